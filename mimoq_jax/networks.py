@@ -1,0 +1,191 @@
+"""Networks: the rank-one layer, the MIMO critic, the naive ensemble critic, the actor.
+
+Axis convention: member axis first. A critic takes ``obs (K, N, obs_dim)`` and
+``act (K, N, act_dim)`` -- member k sees row k -- and returns ``q (K, N)``. With ``tile``
+batching every member sees the same N = B rows; with ``split`` each sees its own N = B / K.
+Given ``member_idx (B,)`` instead, a critic takes ``obs (B, obs_dim)``, ``act (B, act_dim)``
+and returns ``q (B,)``: sample b evaluated by member ``member_idx[b]`` only.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Initializer = Callable[..., jax.Array]
+
+# PyTorch-Linear style fan-in uniform, U(+-1/sqrt(fan_in)), as in EDAC / CORL.
+fan_in_uniform = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+hidden_bias = nn.initializers.constant(0.1)
+
+
+def small_uniform(scale: float = 3e-3) -> Initializer:
+    """U(-scale, scale): the EDAC / CORL init of the last layer (weights and bias)."""
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -scale, scale)
+
+    return init
+
+
+def random_sign(key, shape, dtype=jnp.float32) -> jax.Array:
+    """+-1 with p = 1/2: fast weights start as random signs, the only source of member
+    diversity (an all-ones init would keep every member identical forever)."""
+    return jax.random.rademacher(key, shape, dtype)
+
+
+class RankOneDense(nn.Module):
+    """Dense layer of K members sharing ``W``: ``W_k = W o (v_k s_k^T)``.
+
+    Parameters: ``kernel W (m, n)``, ``fast_in V (K, m)``, ``fast_out S (K, n)``,
+    ``bias B (K, n)`` -- ``mn + K(m + 2n)`` numbers. Computed as ``((X o V) W) o S + B``,
+    never forming ``W_k``.
+
+    Input ``x (K, N, m)`` -> ``(K, N, n)``; or with ``member_idx (B,)``, ``x (B, m)`` ->
+    ``(B, n)`` using each row's own member (fast weights gathered per row).
+    """
+
+    features: int
+    num_members: int
+    kernel_init: Initializer = fan_in_uniform
+    bias_init: Initializer = hidden_bias
+
+    @nn.compact
+    def __call__(self, x: jax.Array, member_idx: jax.Array | None = None) -> jax.Array:
+        k, m, n = self.num_members, x.shape[-1], self.features
+        kernel = self.param("kernel", self.kernel_init, (m, n))
+        fast_in = self.param("fast_in", random_sign, (k, m))
+        fast_out = self.param("fast_out", random_sign, (k, n))
+        bias = self.param("bias", lambda key, shape: self.bias_init(key, shape), (k, n))
+        if member_idx is None:
+            h = jnp.einsum("knm,mo->kno", x * fast_in[:, None, :], kernel)
+            return h * fast_out[:, None, :] + bias[:, None, :]
+        h = (x * fast_in[member_idx]) @ kernel
+        return h * fast_out[member_idx] + bias[member_idx]
+
+
+class MIMOCritic(nn.Module):
+    """K Q-heads from one stack of rank-one layers (ReLU, no LayerNorm)."""
+
+    hidden_dims: Sequence[int]
+    num_members: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, act: jax.Array,
+                 member_idx: jax.Array | None = None) -> jax.Array:
+        x = jnp.concatenate([obs, act], axis=-1)
+        for width in self.hidden_dims:
+            x = nn.relu(RankOneDense(width, self.num_members)(x, member_idx))
+        q = RankOneDense(1, self.num_members, kernel_init=small_uniform(),
+                         bias_init=small_uniform())(x, member_idx)
+        return q[..., 0]
+
+
+class _QNet(nn.Module):
+    hidden_dims: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden_dims:
+            x = nn.relu(nn.Dense(width, kernel_init=fan_in_uniform, bias_init=hidden_bias)(x))
+        return nn.Dense(1, kernel_init=small_uniform(), bias_init=small_uniform())(x)[..., 0]
+
+
+class EnsembleCritic(nn.Module):
+    """The naive ensemble (SAC-N): K independent dense nets, vmapped over the member axis.
+
+    ``K * sum(mn + n)`` parameters. With ``member_idx`` it evaluates all K heads and picks
+    one per row, so the backward pass still costs K members: a dense ensemble has no shared
+    weights to gather from (this is the baseline the arg-min backward is compared with).
+    """
+
+    hidden_dims: Sequence[int]
+    num_members: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, act: jax.Array,
+                 member_idx: jax.Array | None = None) -> jax.Array:
+        nets = nn.vmap(_QNet, variable_axes={"params": 0}, split_rngs={"params": True},
+                       in_axes=0, out_axes=0, axis_size=self.num_members)(self.hidden_dims)
+        if member_idx is None:
+            return nets(jnp.concatenate([obs, act], axis=-1))
+        x = jnp.concatenate([obs, act], axis=-1)
+        q_all = nets(jnp.broadcast_to(x, (self.num_members,) + x.shape))  # (K, B)
+        return jnp.take_along_axis(q_all, member_idx[None, :], axis=0)[0]
+
+
+class TanhGaussianActor(nn.Module):
+    """Gaussian policy squashed by tanh; returns ``(mean, log_std)`` of the pre-tanh Gaussian."""
+
+    hidden_dims: Sequence[int]
+    act_dim: int
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = obs
+        for width in self.hidden_dims:
+            x = nn.relu(nn.Dense(width, kernel_init=fan_in_uniform, bias_init=hidden_bias)(x))
+        mean = nn.Dense(self.act_dim, kernel_init=small_uniform(), bias_init=small_uniform())(x)
+        log_std = nn.Dense(self.act_dim, kernel_init=small_uniform(),
+                           bias_init=small_uniform())(x)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+def _gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    z = (u - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
+
+
+def _tanh_log_det(u: jax.Array) -> jax.Array:
+    # log(1 - tanh(u)^2), written so it stays finite for large |u|.
+    return jnp.sum(2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+
+
+def sample_action(key: jax.Array, mean: jax.Array, log_std: jax.Array
+                  ) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised ``a = tanh(mean + std * eps)`` and ``log pi(a|s)`` (summed over dims)."""
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    return jnp.tanh(u), _gaussian_log_prob(u, mean, log_std) - _tanh_log_det(u)
+
+
+def action_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array,
+                    eps: float = 1e-6) -> jax.Array:
+    """``log pi(a|s)`` of given (dataset) actions: inverse tanh of the action clipped into
+    ``(-1 + eps, 1 - eps)``, so actions at the bounds stay finite."""
+    a = jnp.clip(action, -1.0 + eps, 1.0 - eps)
+    u = jnp.arctanh(a)
+    return _gaussian_log_prob(u, mean, log_std) - jnp.sum(jnp.log1p(-a**2), axis=-1)
+
+
+def make_critic(kind: str, hidden_dims: Sequence[int], num_members: int) -> nn.Module:
+    """The critic named by ``Config.critic``: ``mimo`` or ``ensemble``."""
+    if kind == "mimo":
+        return MIMOCritic(tuple(hidden_dims), num_members)
+    if kind == "ensemble":
+        return EnsembleCritic(tuple(hidden_dims), num_members)
+    raise ValueError(f"unknown critic {kind!r}; expected 'mimo' or 'ensemble'")
+
+
+def tile_members(x: jax.Array, num_members: int) -> jax.Array:
+    """``(B, ...) -> (K, B, ...)``: every member sees the whole batch."""
+    return jnp.broadcast_to(x, (num_members,) + x.shape)
+
+
+def split_members(x: jax.Array, num_members: int) -> jax.Array:
+    """``(B, ...) -> (K, B / K, ...)``: member k sees rows ``k*B/K .. (k+1)*B/K - 1``."""
+    return x.reshape((num_members, x.shape[0] // num_members) + x.shape[1:])
+
+
+def mimo_param_count(dims: Sequence[int], num_members: int) -> int:
+    """``sum_layers (mn + K(m + 2n))`` for layer sizes ``dims = (in, h1, ..., out)``."""
+    return sum(m * n + num_members * (m + 2 * n) for m, n in zip(dims[:-1], dims[1:]))
+
+
+def ensemble_param_count(dims: Sequence[int], num_members: int) -> int:
+    """``K sum_layers (mn + n)`` for a naive ensemble of dense nets."""
+    return num_members * sum(m * n + n for m, n in zip(dims[:-1], dims[1:]))
