@@ -51,11 +51,12 @@ def vmapped_update(agent: MIMOQ) -> Callable[[TrainState, dict], tuple[TrainStat
 def vmapped_update_n(agent: MIMOQ, num_steps: int
                      ) -> Callable[[TrainState, dict], tuple[TrainState, Metrics]]:
     """``update_n`` over seeds; one dataset, shared by every seed (each samples its own
-    batches with its own key). Metrics come back ``(S,)`` each. The input state is donated."""
+    batches with its own key). Metrics come back ``(S,)`` each. The state is not donated:
+    a Ctrl-C between the call and the assignment must still find the old state readable."""
     axes = _axes_for(agent)
     fn = jax.vmap(lambda s, d: agent.update_n(s, d, num_steps), in_axes=(axes, None),
                   out_axes=(axes, 0))
-    return jax.jit(fn, donate_argnums=0)
+    return jax.jit(fn)
 
 
 def vmapped_act(agent: MIMOQ) -> Callable[[object, jax.Array], jax.Array]:

@@ -1,0 +1,103 @@
+"""Atomic checkpoints of a (seeded) train state plus a JSON-able side record.
+
+A checkpoint is one ``.npz`` file: the state's leaves in tree order and a JSON blob
+(``extra``: step, metrics bookkeeping, the flags that made the run). It is written to a
+temporary name and renamed, so a killed writer never leaves a half file under the real
+name; a corrupt file (cut short, bad CRC) fails to load and the older one is used.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+_NAME = re.compile(r"^ckpt_(\d{10})\.npz$")
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be read or does not fit the expected state."""
+
+
+def save_checkpoint(path: str | os.PathLike, state: Any, extra: dict) -> None:
+    """Write ``state`` (any pytree of arrays) and ``extra`` to ``path`` atomically."""
+    path = Path(path)
+    leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
+    arrays = {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves)}
+    arrays["extra_json"] = np.frombuffer(json.dumps(extra).encode(), dtype=np.uint8)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike, template: Any) -> tuple[Any, dict]:
+    """Read a checkpoint into the structure of ``template`` (shapes and dtypes checked)."""
+    path = Path(path)
+    try:
+        with np.load(path) as f:
+            extra = json.loads(bytes(f["extra_json"]).decode())
+            names = sorted(n for n in f.files if n.startswith("leaf_"))
+            leaves = [f[n] for n in names]
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as e:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({e})") from None
+    ref_leaves, treedef = jax.tree.flatten(template)
+    if len(leaves) != len(ref_leaves):
+        raise CheckpointError(f"{path}: holds {len(leaves)} arrays, the run expects "
+                              f"{len(ref_leaves)} (different config?)")
+    for i, (got, ref) in enumerate(zip(leaves, ref_leaves)):
+        if got.shape != np.shape(ref) or got.dtype != np.asarray(ref).dtype:
+            raise CheckpointError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, the "
+                                  f"run expects {np.asarray(ref).dtype}{list(np.shape(ref))}")
+    return jax.tree.unflatten(treedef, leaves), extra
+
+
+class CheckpointManager:
+    """``<dir>/ckpt_<step>.npz``, keeping the newest ``keep`` files."""
+
+    def __init__(self, directory: str | os.PathLike, keep: int = 2):
+        self.directory = Path(directory)
+        self.keep = keep
+
+    def steps(self) -> list[int]:
+        """Steps of the checkpoints on disk, newest first."""
+        if not self.directory.is_dir():
+            return []
+        found = (_NAME.match(p.name) for p in self.directory.iterdir())
+        return sorted((int(m.group(1)) for m in found if m), reverse=True)
+
+    def path(self, step: int) -> Path:
+        return self.directory / f"ckpt_{step:010d}.npz"
+
+    def save(self, step: int, state: Any, extra: dict) -> Path:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        path = self.path(step)
+        save_checkpoint(path, state, extra)
+        for old in self.steps()[self.keep:]:
+            self.path(old).unlink(missing_ok=True)
+        return path
+
+    def restore_latest(self, template: Any) -> tuple[Any | None, dict | None, list[str]]:
+        """``(state, extra, warnings)`` of the newest checkpoint that loads, with one warning
+        per newer one that did not; ``(None, None, warnings)`` when none loads."""
+        warnings = []
+        for step in self.steps():
+            try:
+                state, extra = load_checkpoint(self.path(step), template)
+                return state, extra, warnings
+            except CheckpointError as e:
+                warnings.append(f"skipping corrupt checkpoint: {e}")
+        return None, None, warnings
