@@ -163,7 +163,7 @@ def main(argv):
         spec, data, source = load_dataset()
         from mimoq_jax.config import preset_for
         preset = preset_for(spec.dataset)
-        ks = [None] if not FLAGS.sweep_K else [int(k) for k in FLAGS.sweep_K]
+        ks = [FLAGS.K] if not FLAGS.sweep_K else [int(k) for k in FLAGS.sweep_K]
         configs = [build_config(k, preset) for k in ks]
         grid = sweep_grid()
         base_out = Path(FLAGS.out) if FLAGS.out else default_out(spec, configs[0])

@@ -1,0 +1,34 @@
+"""Shared fixtures: small D4RL-format files the tests write themselves."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments.random_dataset import random_action_dataset
+from mimoq_jax.data import write_d4rl
+
+REPO = Path(__file__).resolve().parents[1]
+
+# Tiny agent and evaluation, so an end-to-end run takes seconds on 2 CPU cores.
+TINY = ["--hidden=16,16", "--actor_hidden=16,16", "--K=2", "--batch_size=32",
+        "--eval_episodes=1", "--max_episode_steps=20"]
+
+
+@pytest.fixture(scope="session")
+def hopper_file(tmp_path_factory) -> Path:
+    """3000 uniformly random Hopper-v5 transitions in the D4RL layout."""
+    path = tmp_path_factory.mktemp("data") / "hopper_random_small.hdf5"
+    write_d4rl(path, random_action_dataset("Hopper-v5", 3000, seed=0))
+    return path
+
+
+def run_train(*args: str, env: dict | None = None, check: bool = False,
+              timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python -m experiments.train ARGS`` from the repo root, output captured."""
+    full_env = {**os.environ, "JAX_PLATFORMS": "cpu", **(env or {})}
+    return subprocess.run([sys.executable, "-m", "experiments.train", *args], cwd=REPO,
+                          env=full_env, capture_output=True, text=True, check=check,
+                          timeout=timeout)
