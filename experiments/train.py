@@ -129,25 +129,31 @@ def check_flags() -> None:
         raise UsageError(f"--eval_episodes must be >= 0, got {FLAGS.eval_episodes}")
 
 
-def load_dataset():
-    """``(spec, data, source description)`` for the flags, or a UsageError / DatasetError."""
+def env_spec():
+    """The EnvSpec of ``--env`` (the demo dataset's when absent)."""
     from mimoq_jax import data as D
     from mimoq_jax.data import demo
     try:
-        spec = D.parse_env_name(FLAGS.env or demo.DEMO_ENV)
+        return D.parse_env_name(FLAGS.env or demo.DEMO_ENV)
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+def load_dataset(spec):
+    """``(data, source description)`` for the flags, or a DatasetError."""
+    from mimoq_jax import data as D
+    from mimoq_jax.data import demo
     if FLAGS.dataset:
         path = Path(FLAGS.dataset)
     elif FLAGS.env is None:
         path = demo.demo_path()
     elif FLAGS.source == "minari":
         dataset_id = D.minari_dataset_id(spec)
-        return spec, D.load_minari(dataset_id, obs_dim=spec.obs_dim, act_dim=spec.act_dim), \
-            f"minari:{dataset_id}"
+        return (D.load_minari(dataset_id, obs_dim=spec.obs_dim, act_dim=spec.act_dim),
+                f"minari:{dataset_id}")
     else:
         path = D.get_d4rl(spec, download=FLAGS.download)
-    return spec, D.load_d4rl(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim), str(path)
+    return D.load_d4rl(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim), str(path)
 
 
 def default_out(spec, cfg) -> Path:
@@ -159,13 +165,18 @@ def main(argv):
     from mimoq_jax.data import DatasetError
     from mimoq_jax.checkpoint import CheckpointError
     try:
+        # Everything that can be refused is checked before any data is read or file written.
         check_flags()
-        spec, data, source = load_dataset()
+        spec = env_spec()
         from mimoq_jax.config import preset_for
         preset = preset_for(spec.dataset)
-        ks = [FLAGS.K] if not FLAGS.sweep_K else [int(k) for k in FLAGS.sweep_K]
+        try:
+            ks = [FLAGS.K] if not FLAGS.sweep_K else [int(k) for k in FLAGS.sweep_K]
+        except ValueError:
+            raise UsageError(f"--sweep_K: expected integers, got {FLAGS.sweep_K}") from None
         configs = [build_config(k, preset) for k in ks]
         grid = sweep_grid()
+        data, source = load_dataset(spec)
         base_out = Path(FLAGS.out) if FLAGS.out else default_out(spec, configs[0])
         from experiments.train_loop import RunOptions, run_training
         opts = RunOptions(
