@@ -20,6 +20,11 @@ the end, the medium policy is picked afterwards. The SAC state, the snapshots an
 buffer are checkpointed atomically in ``--work_dir``: re-running the same command continues
 training where the last checkpoint left it, and keeps dataset files this same run already
 wrote. Dataset files are written under a temporary name and renamed.
+
+Cost on the project's 2-core CPU machine (measured, shared with other jobs): SAC with
+256x256 nets runs at about 100-200 updates/s, so the default --train_steps=300000 (where
+SAC usually reaches a Hopper return of 2000-3000) takes 30-50 minutes; rollouts for the
+datasets run at about 4000 env steps/s.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ flags.DEFINE_enum("env", None, list(ENVS), "MuJoCo env whose five datasets to ma
 flags.DEFINE_integer("size", 1_000_000, "transitions per dataset (as D4RL); medium-expert "
                      "holds 2x, medium-replay the buffer up to the medium policy (at most "
                      "--size, its most recent rows)")
-flags.DEFINE_integer("train_steps", 200_000, "SAC env steps; after --warmup, one gradient "
+flags.DEFINE_integer("train_steps", 300_000, "SAC env steps; after --warmup, one gradient "
                      "update per env step (x --utd)")
 flags.DEFINE_integer("seed", 0, "seed of the SAC run, the envs and the rollouts")
 flags.DEFINE_string("out", None, "dataset folder; default the D4RL cache "
