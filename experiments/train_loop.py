@@ -11,7 +11,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import numpy as np
 
 from mimoq_jax import seeds as seeds_lib
 from mimoq_jax.agent import MIMOQ
+from mimoq_jax.atomic import atomic_path
 from mimoq_jax.checkpoint import CheckpointManager
 from mimoq_jax.config import Config
 from mimoq_jax.data import normalized_score
@@ -46,15 +46,9 @@ class RunOptions:
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True)
+        f.write("\n")
 
 
 def run_name(hparams: dict[str, float]) -> str:
@@ -78,10 +72,8 @@ def _truncate_metrics(path: Path, last_step: int) -> None:
                 kept.append(line)
         except (json.JSONDecodeError, KeyError):
             pass  # a line cut short by a kill: it is re-made after the resume
-    fd, tmp = tempfile.mkstemp(dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write("".join(line + "\n" for line in kept))
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        tmp.write_text("".join(line + "\n" for line in kept))
 
 
 def _mean_std(x: np.ndarray) -> tuple[float, float]:

@@ -2,7 +2,8 @@
 
 On a Hopper-v5 dataset of uniformly random actions (~200k transitions, made here), two
 seeds of MIMO-Q (K = 10, tile) must end at least 5 normalised points above the normalised
-return of the data's own episodes. Budget: under 30 minutes on the 2-core CI machine.
+return of the data's own episodes. Budget: under 30 minutes on the 2-core CI machine, which
+is why the nets are 2 x 256 here (the paper's 3 x 256 costs about 1.6x more per step).
 """
 
 import json
@@ -29,6 +30,7 @@ def test_mimoq_learns_beyond_random_hopper_data(tmp_path: Path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "experiments.train", "--env=hopper-random",
            f"--dataset={path}", "--seeds=2", "--K=10", "--batching=tile", "--beta=0",
+           "--hidden=256,256", "--actor_hidden=256,256",
            f"--steps={STEPS}", f"--eval_every={STEPS // 6}", f"--log_every={STEPS // 30}",
            "--checkpoint_every=0", "--eval_episodes=10", f"--out={out}"]
     subprocess.run(cmd, check=True, cwd=Path(__file__).resolve().parents[1])

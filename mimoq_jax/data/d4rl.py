@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
+
+from mimoq_jax.atomic import atomic_path
 
 REQUIRED_KEYS: tuple[str, ...] = ("observations", "actions", "rewards", "terminals", "timeouts")
 TRANSITION_KEYS: tuple[str, ...] = (
@@ -262,26 +263,17 @@ def write_d4rl(
     path = Path(path)
     validate_transitions(data, path, keys=REQUIRED_KEYS)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Same folder as the target so os.replace is a rename on one filesystem.
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        with h5py.File(tmp, "w") as f:
-            for k in TRANSITION_KEYS:
-                if k not in data:
-                    continue
-                if k in _FLAG_KEYS:
-                    value = np.asarray(data[k]) != 0
-                else:
-                    value = np.asarray(data[k], dtype=np.float32)
-                f.create_dataset(k, data=value, compression=compression)
-            for name, value in (attrs or {}).items():
-                f.attrs[name] = _attr_value(value)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        for k in TRANSITION_KEYS:
+            if k not in data:
+                continue
+            if k in _FLAG_KEYS:
+                value = np.asarray(data[k]) != 0
+            else:
+                value = np.asarray(data[k], dtype=np.float32)
+            f.create_dataset(k, data=value, compression=compression)
+        for name, value in (attrs or {}).items():
+            f.attrs[name] = _attr_value(value)
 
 
 def dataset_returns(data: Mapping[str, np.ndarray]) -> np.ndarray:
