@@ -107,6 +107,10 @@ def run_training(cfg: Config, grid: list[dict[str, float]], spec, data: dict, so
             raise UsageError(f"{out} holds a run with a different configuration; "
                              f"use another --out (or delete it)")
     write_json_atomic(config_path, {**record, "flags": flag_values or {}})
+    print(f"{spec.name}: {record['num_transitions']} transitions from {source}; "
+          f"{rows} agents ({n_runs} sweep point(s) x {n_seeds} seed(s)); critic={cfg.critic} "
+          f"K={cfg.num_members} batching={cfg.batching}; min of K heads ~ mean - "
+          f"{record['royston_coefficient']:.2f} std (Royston)", file=sys.stderr, flush=True)
 
     metrics_path = out / "metrics.jsonl"
     ckpts = CheckpointManager(out / "checkpoints")
