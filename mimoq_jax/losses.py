@@ -59,7 +59,7 @@ def min_over_heads(apply_fn: CriticApply, params, obs: jax.Array, act: jax.Array
     the same value and gradient as ``jnp.min``, at about one member's backward cost.
     ``q_all`` is returned for diagnostics and carries no gradient in that mode.
     """
-    if not argmin_backward:
+    if not argmin_backward or num_members == 1:  # one head: nothing to pick
         q_all = apply_fn(params, tile_members(obs, num_members), tile_members(act, num_members))
         return jnp.min(q_all, axis=0), q_all
     q_all = jax.lax.stop_gradient(apply_fn(

@@ -61,8 +61,10 @@ class RankOneDense(nn.Module):
         fast_out = self.param("fast_out", random_sign, (k, n))
         bias = self.param("bias", lambda key, shape: self.bias_init(key, shape), (k, n))
         if member_idx is None:
-            h = jnp.einsum("knm,mo->kno", x * fast_in[:, None, :], kernel)
-            return h * fast_out[:, None, :] + bias[:, None, :]
+            # One (K*N, m) @ (m, n) GEMM: XLA's CPU batched-dot path for the 3-D einsum was
+            # measured slower, most of all under the seed vmap.
+            rows = (x * fast_in[:, None, :]).reshape(-1, m) @ kernel
+            return rows.reshape(k, -1, n) * fast_out[:, None, :] + bias[:, None, :]
         h = (x * fast_in[member_idx]) @ kernel
         return h * fast_out[member_idx] + bias[member_idx]
 
