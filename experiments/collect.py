@@ -535,12 +535,14 @@ def concat(a: dict, b: dict) -> dict:
 
 
 def pick_medium(snapshots: list[dict], threshold: float) -> dict:
-    """The first snapshot (before the final one) whose evaluation return reaches
-    ``threshold``; if none does, the one whose return is closest to it."""
-    for snap in snapshots[:-1]:
-        if snap["eval_return"] >= threshold:
-            return snap
-    return min(snapshots, key=lambda s: abs(s["eval_return"] - threshold))
+    """The snapshot before the final one whose evaluation return is closest to
+    ``threshold`` (the earliest on a tie); the final one only if it is the only one.
+
+    Not "the first to reach it": SAC's return can jump from below the threshold to twice
+    it between two evaluations (seen on Hopper: 369 -> 970 for a threshold of 470), and the
+    first snapshot past it is then far from a third of the expert."""
+    earlier = snapshots[:-1] or snapshots
+    return min(earlier, key=lambda s: abs(s["eval_return"] - threshold))
 
 
 def make_datasets(agent, settings, spec, buffer: HostBuffer, snapshots, policies,
@@ -555,11 +557,12 @@ def make_datasets(agent, settings, spec, buffer: HostBuffer, snapshots, policies
     threshold = FLAGS.medium_fraction * final["eval_return"]
     medium = pick_medium(snapshots, threshold)
     if medium is final:
-        print(f"warning: no snapshot before the final one reached {threshold:.1f}; medium "
-              f"is the snapshot closest to it", flush=True)
+        print("warning: only the final snapshot exists; medium is the expert policy",
+              flush=True)
     run_id = hashlib.sha1(json.dumps(
         {"settings": settings, "size": size, "final_step": final["step"],
-         "medium_fraction": FLAGS.medium_fraction, "collect_envs": FLAGS.collect_envs},
+         "medium_fraction": FLAGS.medium_fraction, "collect_envs": FLAGS.collect_envs,
+         "medium_rule": "closest"},
         sort_keys=True).encode()).hexdigest()[:12]
     random_params = jax.jit(agent.init)(
         jax.random.PRNGKey(FLAGS.seed + 104_729)).actor_params
@@ -569,6 +572,7 @@ def make_datasets(agent, settings, spec, buffer: HostBuffer, snapshots, policies
               "command": "python -m experiments.collect " + " ".join(sys.argv[1:]),
               "settings": settings, "train_steps": final["step"],
               "medium_fraction": FLAGS.medium_fraction, "medium_threshold": threshold,
+              "medium_rule": "evaluation return closest to the threshold",
               "medium_step": medium["step"], "medium_eval_return": medium["eval_return"],
               "expert_step": final["step"], "expert_eval_return": final["eval_return"],
               "collect_id": run_id}
@@ -699,8 +703,8 @@ def main(argv):
         threshold = FLAGS.medium_fraction * final["eval_return"]
         medium = pick_medium(snapshots, threshold)
         print_table(rows, f"expert (step {final['step']}) evaluation return "
-                          f"{final['eval_return']:.1f}; medium threshold {threshold:.1f} "
-                          f"reached at step {medium['step']} "
+                          f"{final['eval_return']:.1f}; medium target {threshold:.1f}, closest "
+                          f"snapshot at step {medium['step']} "
                           f"(evaluation return {medium['eval_return']:.1f})")
     except (UsageError, DatasetError, CheckpointError, OSError) as e:
         if FLAGS.verbosity > 0:

@@ -137,12 +137,13 @@ def test_replay_dataset_env_by_env_and_capped():
     assert capped["observations"][:, 0].tolist() == [6, 8, 10, 7, 9, 11]
 
 
-def test_pick_medium_first_snapshot_past_threshold():
+def test_pick_medium_closest_snapshot_before_the_final():
     from experiments.collect import pick_medium
     snaps = [{"step": s, "eval_return": r} for s, r in
-             [(1, 10.0), (2, 40.0), (3, 20.0), (4, 35.0), (5, 90.0)]]
-    assert pick_medium(snaps, 30.0)["step"] == 2
-    assert pick_medium(snaps, 95.0)["step"] == 5  # none before the last: the closest
+             [(1, 10.0), (2, 40.0), (3, 20.0), (4, 33.0), (5, 90.0)]]
+    assert pick_medium(snaps, 30.0)["step"] == 4   # closest, not the first past it (2)
+    assert pick_medium(snaps, 95.0)["step"] == 2   # never the final one while others exist
+    assert pick_medium(snaps[:1], 5.0)["step"] == 1
 
 
 def test_shipped_demo_dataset():

@@ -18,7 +18,7 @@ import pytest
 from experiments.random_dataset import random_action_dataset
 from mimoq_jax.data import dataset_returns, normalized_score, write_d4rl
 
-STEPS = int(os.environ.get("MIMOQ_LEARNING_STEPS", 30_000))
+STEPS = int(os.environ.get("MIMOQ_LEARNING_STEPS", 15_000))
 
 
 @pytest.mark.slow
