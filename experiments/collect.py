@@ -43,46 +43,49 @@ ENVS = ("halfcheetah", "hopper", "walker2d")
 KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 
 FLAGS = flags.FLAGS
-flags.DEFINE_enum("env", None, list(ENVS), "MuJoCo env whose five datasets to make")
-flags.DEFINE_integer("size", 1_000_000, "transitions per dataset (as D4RL); medium-expert "
-                     "holds 2x, medium-replay the buffer up to the medium policy (at most "
-                     "--size, its most recent rows)")
-flags.DEFINE_integer("train_steps", 300_000, "SAC env steps; after --warmup, one gradient "
-                     "update per env step (x --utd)")
-flags.DEFINE_integer("seed", 0, "seed of the SAC run, the envs and the rollouts")
-flags.DEFINE_string("out", None, "dataset folder; default the D4RL cache "
-                    "($D4RL_DATASET_DIR, else ~/.d4rl/datasets)")
-flags.DEFINE_string("work_dir", None, "SAC checkpoint (state, snapshots, replay buffer); "
-                    "default <out>/collect-<env>-s<seed>")
-flags.DEFINE_bool("resume", True, "continue from the checkpoint in --work_dir and keep "
-                  "dataset files this run already wrote (--noresume: start over)")
-flags.DEFINE_integer("stop_after", None, "stop training at this many env steps: checkpoint "
-                     "and exit without datasets (re-run to continue)")
-# --- SAC
-flags.DEFINE_integer("num_envs", 1, "training envs stepped together; num_envs * utd "
-                     "updates per batched step")
-flags.DEFINE_integer("utd", 1, "gradient updates per env step")
-flags.DEFINE_integer("warmup", 5000, "env steps of uniformly random actions before the first "
-                     "update")
-flags.DEFINE_list("hidden", ["256", "256"], "critic hidden sizes")
-flags.DEFINE_list("actor_hidden", None, "actor hidden sizes (default: --hidden)")
-flags.DEFINE_integer("batch_size", 256, "SAC mini-batch size")
-flags.DEFINE_float("lr", 3e-4, "actor, critic and temperature learning rate (Adam)")
-flags.DEFINE_integer("policy_freq", 1, "critic updates per actor + temperature update")
-flags.DEFINE_float("gamma", 0.99, "discount")
-flags.DEFINE_float("tau", 5e-3, "Polyak rate of the target critic")
-# --- evaluation, snapshots, logging
-flags.DEFINE_integer("eval_every", 5000, "env steps between evaluations; each keeps a policy "
-                     "snapshot (the medium candidates)")
-flags.DEFINE_integer("eval_episodes", 10, "episodes per evaluation (stochastic actions)")
-flags.DEFINE_integer("checkpoint_every", 20_000, "env steps between checkpoints")
-flags.DEFINE_integer("log_every", 5000, "env steps between progress lines")
-flags.DEFINE_integer("max_episode_steps", 1000, "time limit (D4RL: 1000, stored as timeouts)")
-# --- datasets
-flags.DEFINE_float("medium_fraction", 1 / 3, "medium = first snapshot whose evaluation "
-                   "return reaches this fraction of the final one")
-flags.DEFINE_integer("collect_envs", 20, "envs stepped together while writing a dataset "
-                     "(one batched policy call per step)")
+def define_flags() -> None:
+    """Declared only when run as a program: the tests import this module's functions
+    beside other programs that declare flags of the same names (--hidden, --seed)."""
+    flags.DEFINE_enum("env", None, list(ENVS), "MuJoCo env whose five datasets to make")
+    flags.DEFINE_integer("size", 1_000_000, "transitions per dataset (as D4RL); medium-expert "
+                         "holds 2x, medium-replay the buffer up to the medium policy (at most "
+                         "--size, its most recent rows)")
+    flags.DEFINE_integer("train_steps", 300_000, "SAC env steps; after --warmup, one gradient "
+                         "update per env step (x --utd)")
+    flags.DEFINE_integer("seed", 0, "seed of the SAC run, the envs and the rollouts")
+    flags.DEFINE_string("out", None, "dataset folder; default the D4RL cache "
+                        "($D4RL_DATASET_DIR, else ~/.d4rl/datasets)")
+    flags.DEFINE_string("work_dir", None, "SAC checkpoint (state, snapshots, replay buffer); "
+                        "default <out>/collect-<env>-s<seed>")
+    flags.DEFINE_bool("resume", True, "continue from the checkpoint in --work_dir and keep "
+                      "dataset files this run already wrote (--noresume: start over)")
+    flags.DEFINE_integer("stop_after", None, "stop training at this many env steps: checkpoint "
+                         "and exit without datasets (re-run to continue)")
+    # --- SAC
+    flags.DEFINE_integer("num_envs", 1, "training envs stepped together; num_envs * utd "
+                         "updates per batched step")
+    flags.DEFINE_integer("utd", 1, "gradient updates per env step")
+    flags.DEFINE_integer("warmup", 5000, "env steps of uniformly random actions before the first "
+                         "update")
+    flags.DEFINE_list("hidden", ["256", "256"], "critic hidden sizes")
+    flags.DEFINE_list("actor_hidden", None, "actor hidden sizes (default: --hidden)")
+    flags.DEFINE_integer("batch_size", 256, "SAC mini-batch size")
+    flags.DEFINE_float("lr", 3e-4, "actor, critic and temperature learning rate (Adam)")
+    flags.DEFINE_integer("policy_freq", 1, "critic updates per actor + temperature update")
+    flags.DEFINE_float("gamma", 0.99, "discount")
+    flags.DEFINE_float("tau", 5e-3, "Polyak rate of the target critic")
+    # --- evaluation, snapshots, logging
+    flags.DEFINE_integer("eval_every", 5000, "env steps between evaluations; each keeps a policy "
+                         "snapshot (the medium candidates)")
+    flags.DEFINE_integer("eval_episodes", 10, "episodes per evaluation (stochastic actions)")
+    flags.DEFINE_integer("checkpoint_every", 20_000, "env steps between checkpoints")
+    flags.DEFINE_integer("log_every", 5000, "env steps between progress lines")
+    flags.DEFINE_integer("max_episode_steps", 1000, "time limit (D4RL: 1000, stored as timeouts)")
+    # --- datasets
+    flags.DEFINE_float("medium_fraction", 1 / 3, "medium = first snapshot whose evaluation "
+                       "return reaches this fraction of the final one")
+    flags.DEFINE_integer("collect_envs", 20, "envs stepped together while writing a dataset "
+                         "(one batched policy call per step)")
 
 CHECKPOINT = "sac.npz"
 BATCH_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
@@ -718,4 +721,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

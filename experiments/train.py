@@ -12,6 +12,7 @@ record per evaluation per seed, flushed as written) and checkpoints under
 from __future__ import annotations
 
 import itertools
+import signal
 import sys
 from pathlib import Path
 
@@ -160,8 +161,16 @@ def default_out(spec, cfg) -> Path:
     return Path("runs") / f"{spec.name}-{cfg.critic}-K{cfg.num_members}-s{FLAGS.seed}"
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv):
     del argv
+    # Ctrl-C and a scheduler's SIGTERM both end in a last checkpoint; a shell that started
+    # us in the background may have left SIGINT ignored, so install the handler ourselves.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _interrupt)
     from mimoq_jax.data import DatasetError
     from mimoq_jax.checkpoint import CheckpointError
     try:
