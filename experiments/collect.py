@@ -39,6 +39,8 @@ from pathlib import Path
 
 from absl import app, flags
 
+from experiments.cli import run_reporting
+
 ENVS = ("halfcheetah", "hopper", "walker2d")
 KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 
@@ -679,7 +681,7 @@ def main(argv):
     del argv
     from mimoq_jax.checkpoint import CheckpointError
     from mimoq_jax.data import DatasetError
-    try:
+    def body() -> None:
         check_flags()
         from mimoq_jax.data import d4rl_cache_dir, parse_env_name
         from mimoq_jax.evaluation import Evaluator
@@ -709,15 +711,10 @@ def main(argv):
                           f"{final['eval_return']:.1f}; medium target {threshold:.1f}, closest "
                           f"snapshot at step {medium['step']} "
                           f"(evaluation return {medium['eval_return']:.1f})")
-    except (UsageError, DatasetError, CheckpointError, OSError) as e:
-        if FLAGS.verbosity > 0:
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        print("interrupted: re-run the same command to continue from the last checkpoint",
-              file=sys.stderr)
-        sys.exit(130)
+
+    run_reporting(body, (UsageError, DatasetError, CheckpointError, OSError),
+                  FLAGS.verbosity,
+                  "interrupted: re-run the same command to continue from the last checkpoint")
 
 
 if __name__ == "__main__":

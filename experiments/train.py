@@ -18,6 +18,8 @@ from pathlib import Path
 
 from absl import app, flags
 
+from experiments.cli import run_reporting
+
 FLAGS = flags.FLAGS
 
 # --- what to train on
@@ -173,7 +175,7 @@ def main(argv):
     signal.signal(signal.SIGTERM, _interrupt)
     from mimoq_jax.data import DatasetError
     from mimoq_jax.checkpoint import CheckpointError
-    try:
+    def body() -> None:
         # Everything that can be refused is checked before any data is read or file written.
         check_flags()
         spec = env_spec()
@@ -197,15 +199,10 @@ def main(argv):
         for cfg in configs:
             out = base_out / f"K{cfg.num_members}" if FLAGS.sweep_K else base_out
             run_training(cfg, grid, spec, data, source, out, opts, flag_values)
-    except (UsageError, DatasetError, CheckpointError, OSError) as e:
-        if FLAGS.verbosity > 0:
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        print("interrupted: last checkpoint written; re-run the same command to resume",
-              file=sys.stderr)
-        sys.exit(130)
+
+    run_reporting(body, (UsageError, DatasetError, CheckpointError, OSError),
+                  FLAGS.verbosity,
+                  "interrupted: last checkpoint written; re-run the same command to resume")
 
 
 if __name__ == "__main__":
