@@ -32,11 +32,13 @@ from experiments.cli import configure_host_devices
 configure_host_devices()
 
 import dataclasses  # noqa: E402 - JAX must not start before the host is split
-import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Sequence  # noqa: E402
 
 from absl import app, flags  # noqa: E402
+
+from experiments.cli import parse_flags_one_line, run_reporting  # noqa: E402
+from mimoq_jax.errors import UserError  # noqa: E402
 
 FLAGS = flags.FLAGS
 flags.DEFINE_bool("quick", False, "A subset (K = 1, 10; S = 1, 2; fewer repeats and steps).")
@@ -78,13 +80,26 @@ PASSED = ("repeats", "chunk", "min_time", "seeds_k", "seeds_chunk", "dispatch_st
           "batch_size", "obs_dim", "act_dim", "dataset_size")
 
 
+def positive_ints(name: str, values: list[str] | None) -> tuple[int, ...] | None:
+    """``--name=1,2,10`` as integers, each >= 1; ``UserError`` naming the flag otherwise."""
+    if values is None:
+        return None
+    try:
+        ints = tuple(int(v) for v in values)
+    except ValueError:
+        raise UserError(f"--{name}: expected comma-separated integers, got "
+                        f"{','.join(values)!r}") from None
+    if not ints or min(ints) < 1:
+        raise UserError(f"--{name}: every value must be >= 1, got {','.join(values)!r}")
+    return ints
+
+
 def settings_from_flags():
     """Flags over the quick / full defaults."""
     from mimoq_jax.benchmarking import resolve
     overrides = {name: getattr(FLAGS, name) for name in PASSED}
     for name in INT_LISTS:
-        values = getattr(FLAGS, name)
-        overrides[name] = None if values is None else tuple(int(v) for v in values)
+        overrides[name] = positive_ints(name, getattr(FLAGS, name))
     overrides["sections"] = (None if FLAGS.sections is None
                              else tuple(s.strip() for s in FLAGS.sections))
     overrides["algorithms"] = (None if FLAGS.algorithms is None
@@ -92,7 +107,7 @@ def settings_from_flags():
     try:
         return resolve(overrides, quick=FLAGS.quick)
     except ValueError as e:
-        raise app.UsageError(str(e)) from None
+        raise UserError(f"--sections: {e}") from None
 
 
 def synthetic_dataset(data: dict, obs_dim: int, act_dim: int):
@@ -121,34 +136,46 @@ def training_loop(config, data: dict, folder: Path, steps: int, chunk: int) -> l
             self.rates: list[float] = []
 
         def status(self, status) -> None:
-            self.rates.append(status.updates_per_s)
+            if status.updates_per_s is not None:  # None: the chunk that compiled
+                self.rates.append(status.updates_per_s)
 
     obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
     agent = make_agent(config, obs_dim, act_dim)
     dataset = synthetic_dataset(data, obs_dim, act_dim)
+    # One record per chunk, so no record window cuts a chunk short.
     opts = LoopOptions(seeds=1, steps=steps, eval_every=steps, eval_episodes=0,
                        checkpoint_every=0, status_seconds=0.0, chunk_steps=chunk,
-                       resume=False)
+                       record_every=chunk, resume=False)
     reporter = Rates()
     train(agent, dataset, [{}], opts, RunFolder(folder), reporter)
     return reporter.rates
 
 
 def main(argv: Sequence[str]) -> None:
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments {argv[1:]}")
-    from mimoq_jax.benchmarking import run
-    from mimoq_jax.benchmarking.plot import write_plot
-    from mimoq_jax.benchmarking.report import format_report, to_jsonable
-    results = run(settings_from_flags(), train_loop=training_loop)
-    print("\n" + format_report(results), flush=True)
-    if FLAGS.json:
-        Path(FLAGS.json).write_text(json.dumps(to_jsonable(results), indent=1) + "\n")
-        print(f"wrote {FLAGS.json}")
-    if FLAGS.plot:
-        write_plot(results, FLAGS.plot)
-        print(f"wrote {FLAGS.plot}")
+    def body() -> None:
+        if len(argv) > 1:
+            raise UserError(f"unexpected arguments {' '.join(argv[1:])}; every setting is "
+                            "a --flag (--helpfull lists them)")
+        from experiments.cli import check_output_file
+        from mimoq_jax.benchmarking import run
+        from mimoq_jax.benchmarking.plot import write_plot
+        from mimoq_jax.benchmarking.report import format_report, to_jsonable
+        from mimoq_jax.strict_json import dumps
+        settings = settings_from_flags()
+        for name in ("json", "plot"):  # refused before the (long) measurements
+            if getattr(FLAGS, name):
+                check_output_file(name, getattr(FLAGS, name))
+        results = run(settings, train_loop=training_loop)
+        print("\n" + format_report(results), flush=True)
+        if FLAGS.json:
+            Path(FLAGS.json).write_text(dumps(to_jsonable(results), indent=1) + "\n")
+            print(f"wrote {FLAGS.json}")
+        if FLAGS.plot:
+            write_plot(results, FLAGS.plot)
+            print(f"wrote {FLAGS.plot}")
+
+    run_reporting(body, verbosity=FLAGS.verbosity)
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=parse_flags_one_line)

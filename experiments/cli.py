@@ -33,10 +33,12 @@ def quiet_library_logs() -> None:
 
 def run_reporting(body: Callable[[], None],
                   errors: tuple[type[BaseException], ...] = USER_ERRORS,
-                  verbosity: int = 0, interrupted: str = "interrupted",
+                  verbosity: int = 0,
+                  interrupted: str | Callable[[KeyboardInterrupt], str] = "interrupted",
                   hard_exit_on_interrupt: bool = False) -> None:
     """Run ``body``; ``errors`` end as ``error: <message>`` (exit 2), Ctrl-C as
-    ``interrupted`` (exit 130).
+    ``interrupted`` (exit 130; a function of the interrupt gives a line that says what
+    was saved).
 
     ``hard_exit_on_interrupt``: leave with ``os._exit`` after flushing, for a program that
     may still have a computation running in a background thread (the interpreter's normal
@@ -48,8 +50,8 @@ def run_reporting(body: Callable[[], None],
             raise
         print(f"error: {_one_line(e)}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        print(interrupted, file=sys.stderr)
+    except KeyboardInterrupt as e:
+        print(interrupted if isinstance(interrupted, str) else interrupted(e), file=sys.stderr)
         if hard_exit_on_interrupt:
             sys.stdout.flush()
             sys.stderr.flush()

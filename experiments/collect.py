@@ -27,7 +27,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from experiments.cli import run_reporting
+from experiments.cli import parse_flags_one_line, run_reporting
 from mimoq_jax.checkpoint import CheckpointError
 from mimoq_jax.collection import CollectOptions, run_collection
 from mimoq_jax.collection.datasets import DatasetRow
@@ -149,4 +149,4 @@ def main(argv):
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    app.run(main, flags_parser=parse_flags_one_line)

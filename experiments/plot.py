@@ -3,24 +3,33 @@ folders.
 
     python -m experiments.plot runs/hopper-medium-d4rl-mimoq-K10-s0 runs/... [--out=DIR]
     python -m experiments.plot runs/* --env-table
+    python -m experiments.plot results/campaign --out=docs/campaign
 
 Each RUN_DIR holds ``config.json``, ``metrics.jsonl`` (evaluations) and ``train.jsonl``
-(training records), or ``K<k>/`` sub-folders that do (``--sweep_K``). Writes into
-``--out`` (default: the first RUN_DIR):
+(training records), or ``K<k>/`` sub-folders that do (``--sweep_K``), or is a root with run
+folders somewhere below it. Folders ``<row>/<set>/seed<i>`` (the results campaign's) are
+one run per row and set, seeds ``i``. Writes into ``--out`` (default: the first RUN_DIR):
 
 * ``learning_curves.png``: normalised score against gradient steps, mean ± std over seeds,
   one line per algorithm x sweep point x folder, one panel per dataset; the paper's final
-  D4RL score dotted where the data is D4RL's;
+  D4RL score dotted where the data is D4RL's. Campaign runs: one panel per set (its file
+  and ``--env``), one line per row, the data's own level dashed (a mixed set's best
+  part's);
 * ``training_curves.png``: critic loss, Q, alpha and the Q spread across heads against
   steps, from the training records;
-* ``results.md``: Table-2-style results with algorithms side by side, then every run with
-  its diverged seeds and diagnostics (``mimoq_jax.results``).
+* ``results.md``: Table-2-style results with algorithms side by side (campaign runs: per
+  set, beside the data's own level), then every run with its diverged seeds and
+  diagnostics (``mimoq_jax.results``).
+
+A record line that cannot be read (cut short by a kill, corrupted) is skipped with a
+warning naming its file and line.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +37,10 @@ from absl import app, flags
 
 from experiments.cli import (check_output_file, parse_flags_one_line, quiet_library_logs,
                              run_reporting)
+from mimoq_jax import records
 from mimoq_jax.errors import UserError
-from mimoq_jax.results import (Run, load_runs, mean_std_over_seeds, order_key,
-                               results_markdown)
+from mimoq_jax.results import (Run, load_runs, mean_std_over_seeds, merge_seed_folders,
+                               order_key, results_markdown, run_config, run_data_level)
 
 FLAGS = flags.FLAGS
 
@@ -78,28 +88,63 @@ def _band(ax, x, values, color, label) -> None:
     ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.18, lw=0)
 
 
+def panel_of(run: Run) -> str:
+    """A run's panel: its set for a campaign run, else its ``<env>-<dataset>``."""
+    return f"set:{run.set_name}" if run.set_name else run.env_name
+
+
+def panel_title(run: Run) -> str:
+    """A campaign set's panel names its data file and ``--env`` kind."""
+    if not run.set_name:
+        return run.env_name
+    path = run_config(run.folder).get("identity", {}).get("data", {}).get("path")
+    return f"{Path(path).name if path else run.set_name} (--env={run.env_name})"
+
+
+def data_references(runs: list[Run]) -> dict[str, tuple[str, float]]:
+    """Per campaign panel, the data's line to beat (see ``DataLevel.reference``)."""
+    refs = {}
+    for run in runs:
+        key = panel_of(run)
+        if run.set_name and key not in refs:
+            level = run_data_level(run.folder)
+            if level is not None and level.reference is not None:
+                refs[key] = level.reference
+    return refs
+
+
 def plot_learning_curves(runs: list[Run], path: Path,
                          references: dict[str, float] | None = None) -> None:
-    """One panel per ``<env>-<dataset>``; each run's mean ± std over seeds against steps;
-    ``references`` (label -> score) drawn as dashed lines in every panel."""
+    """One panel per ``<env>-<dataset>`` (per set for campaign runs); each run's mean ± std
+    over seeds against steps; ``references`` (label -> score) drawn as dashed lines in every
+    panel, a campaign set's data level in its own."""
     quiet_library_logs()
-    panels = sorted({r.env_name for r in runs}, key=order_key)
+    first = {}
+    for r in runs:
+        first.setdefault(panel_of(r), r)
+    panels = sorted(first, key=lambda p: (order_key(first[p].env_name), p))
+    own = data_references(runs)
     plt, fig, axes = _figure(len(panels))
     short = short_labels(runs)
     for ax, panel in zip(axes.flat, panels):
-        mine = [r for r in runs if r.env_name == panel]
+        mine = [r for r in runs if panel_of(r) == panel]
+        mine.sort(key=lambda r: r.row or "")
         for i, run in enumerate(mine):
-            label = short[id(run)] + f" (n={run.seeds.size})"
+            label = (run.row or short[id(run)]) + f" (n={run.seeds.size})"
             if run.diverged_seeds:
                 label += f", {len(run.diverged_seeds)} diverged"
             _band(ax, run.steps, run.scores, plt.cm.tab10(i % 10), label)
         paper = next((r.paper for r in mine if r.paper is not None), None)
         if paper is not None:
             ax.axhline(paper, color="0.3", ls=":", lw=1.2, label=f"paper, D4RL (3M steps) {paper}")
-        for j, (name, value) in enumerate((references or {}).items()):
+        lines = dict(references or {})
+        if panel in own:
+            lines[own[panel][0]] = own[panel][1]
+        for j, (name, value) in enumerate(lines.items()):
             ax.axhline(value, color=plt.cm.Dark2(j % 8), ls="--", lw=1.0,
                        label=f"{name} {value:.1f}")
-        ax.set(title=panel, xlabel="gradient steps", ylabel="normalised score")
+        ax.set(title=panel_title(first[panel]), xlabel="gradient steps",
+               ylabel="normalised score")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.25), frameon=False)
     for ax in list(axes.flat)[len(panels):]:
@@ -157,12 +202,26 @@ def _accept_dashes(argv: list[str]) -> list[str]:
     return out
 
 
+def load_runs_warning(run_dirs: list[str]) -> list[Run]:
+    """``load_runs`` (campaign seed folders merged), each record line it skipped reported
+    as one ``warning:`` line on stderr: a silently dropped evaluation would bias a table."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", records.SkippedRecord)
+        runs = merge_seed_folders(load_runs(run_dirs))
+    for w in caught:
+        if issubclass(w.category, records.SkippedRecord):
+            print(f"warning: {w.message}", file=sys.stderr)
+        else:  # not ours to swallow
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return runs
+
+
 def main(argv: list[str]) -> None:
     def body() -> None:
         run_dirs = argv[1:]
         if not run_dirs:
             raise UserError("give at least one RUN_DIR")
-        runs = load_runs(run_dirs)
+        runs = load_runs_warning(run_dirs)
         out = Path(FLAGS.out or run_dirs[0])
         if out.exists() and not out.is_dir():
             raise UserError(f"--out {out}: is a file; name a folder")

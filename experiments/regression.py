@@ -11,7 +11,6 @@ takes well under a minute on a laptop CPU.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from absl import app, flags
 from experiments.cli import (check_output_file, parse_flags_one_line, quiet_library_logs,
                              run_reporting)
 from experiments.config_flags import parse_ints
+from mimoq_jax import strict_json
 from mimoq_jax.errors import UserError
 
 FLAGS = flags.FLAGS
@@ -137,7 +137,7 @@ def fit_and_report() -> None:
                   "noise": FLAGS.noise, "num_train": FLAGS.num_train,
                   "train_mse_per_head": train_mse.tolist(),
                   "final_loss": float(result.losses[-1]), "seconds": seconds}
-        json_path.write_text(json.dumps(record, indent=2) + "\n")
+        json_path.write_text(strict_json.dumps(record, indent=2) + "\n")  # NaN as null
         print(f"wrote {json_path}")
     if not stats["spread_outside"] > stats["spread_inside"]:
         print("warning: the heads spread no more outside the training range than inside",

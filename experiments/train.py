@@ -9,8 +9,9 @@ demo-sized agent (``DEMO``) that trains and scores within minutes on a laptop CP
 episodes). Every ``mimoq_jax.config.Config`` field is a flag; ``--algo`` picks the
 algorithm and its per-dataset preset. All seeds and every ``--sweep_<hparam>`` value train
 side by side; ``--sweep_K`` runs one K after another in ``<out>/K<k>``. A run folder holds
-``config.json``, ``metrics.jsonl`` (evaluations), ``train.jsonl`` (one record per status
-line per agent), ``summary.json`` and checkpoints; the same command resumes it.
+``config.json``, ``metrics.jsonl`` (evaluations), ``train.jsonl`` (one record per agent
+every ``--record_every`` steps), ``summary.json`` and checkpoints; the same command resumes
+it, and a second process given the same folder is refused while the first runs.
 """
 
 from __future__ import annotations
@@ -70,6 +71,12 @@ def _sweepable_everywhere() -> list[str]:
 for _name in _sweepable_everywhere():
     flags.DEFINE_list(f"sweep_{_name}", None, f"{_name} values, vmapped with the seeds")
 flags.DEFINE_list("sweep_K", None, "K values, one run after another (sub-folders K<k>)")
+flags.DEFINE_string("preset", None, "named per-dataset settings of --algo: 'paper' (its "
+                    "published method; for MIMO-Q the entropy bonus in the target and a fixed "
+                    "beta) or a variant (MIMO-Q: 'qscaled'); default: "
+                    "mimoq_jax.config.DEFAULT_PRESET (MIMO-Q: qscaled), else paper")
+flags.DEFINE_bool("dry_run", False, "print the settings each run would use, then exit "
+                  "(no data read, nothing written)")
 
 # ------------------------------------------------------------------ the run
 flags.DEFINE_integer("seeds", 1, "independently seeded agents trained side by side")
@@ -82,6 +89,9 @@ flags.DEFINE_integer("checkpoint_every", 50_000, "steps between checkpoints (0: 
                      "end and on Ctrl-C / SIGTERM)")
 flags.DEFINE_integer("log_every", 0, "steps between status lines (0: every --status_seconds)")
 flags.DEFINE_float("status_seconds", 15.0, "seconds between status lines")
+flags.DEFINE_integer("record_every", 0, "steps between training records in train.jsonl, "
+                     "each the means over those steps (0: a tenth of --eval_every, or of "
+                     "--steps when shorter)")
 flags.DEFINE_string("out", None, "run folder; default runs/<env>-<data>-<algo>-K<K>-s<seed>")
 flags.DEFINE_bool("tensorboard", False, "also write the records as TensorBoard scalars "
                   "into <out>/tensorboard (needs tensorboardX)")
@@ -92,8 +102,9 @@ flags.DEFINE_float("q_divergence", None, "|Q| above which an agent counts as div
 # The demo: a K = 5, 2 x 128 agent on the shipped sample; these replace the defaults (a
 # flag given still wins). Measured time and score: BUILD_NOTES.
 DEMO = {"steps": 15_000, "eval_every": 2_500, "eval_episodes": 5, "checkpoint_every": 5_000}
-DEMO_CONFIG = {"num_members": 5, "hidden_dims": (128, 128), "actor_hidden_dims": (128, 128)}
-PAPER_COMMAND = "python -m experiments.train --env=hopper-medium-replay --seeds=4"
+DEMO_CONFIG = {"hidden_dims": (128, 128), "actor_hidden_dims": (128, 128)}
+DEMO_MIMOQ = {"num_members": 5}  # MIMO-Q only: the other algorithms keep their published K
+PAPER_COMMAND = "python -m experiments.train --env=hopper-medium-replay --preset=paper --seeds=4"
 
 
 def is_demo() -> bool:
@@ -115,15 +126,22 @@ def algo() -> str:
 
 def build_configs(spec) -> list:
     """One Config per ``--sweep_K`` value (one when not sweeping K)."""
-    from mimoq_jax.config import preset_for
+    from mimoq_jax.config import LR_DECAY_ALGOS, method_preset, preset_for, preset_names
     from mimoq_jax.errors import UserError
     if FLAGS.sweep_K and FLAGS["K"].present:
         raise UserError("--K and --sweep_K: give one (--sweep_K runs each K in turn)")
+    if FLAGS.preset and FLAGS.preset not in preset_names(algo()):
+        raise UserError(f"--preset={FLAGS.preset}: --algo={algo()} has "
+                        f"{', '.join(preset_names(algo()))}")
     try:
-        preset = preset_for(algo(), spec.dataset, spec.env)
+        preset = preset_for(algo(), spec.dataset, spec.env, FLAGS.preset)
     except ValueError:  # a dataset kind with no preset (e.g. Minari's "simple")
-        preset = {}
-    layers = [preset, DEMO_CONFIG if is_demo() else {}, {"algo": algo()}]
+        preset = method_preset(algo(), FLAGS.preset)
+    demo = {**DEMO_CONFIG, **(DEMO_MIMOQ if algo() == "mimoq" else {})} if is_demo() else {}
+    # A learning-rate schedule over the run (IQL's actor) spans this run's --steps, unless
+    # --lr_decay_steps is given.
+    horizon = {"lr_decay_steps": run_setting("steps")} if algo() in LR_DECAY_ALGOS else {}
+    layers = [preset, demo, horizon, {"algo": algo()}]
     ks = config_flags.parse_ints("sweep_K", FLAGS.sweep_K) if FLAGS.sweep_K else [None]
     return [config_flags.config_from_flags(
         FLAGS, CONFIG_FLAGS, *layers, *([{"num_members": k}] if k else [])) for k in ks]
@@ -148,7 +166,8 @@ def loop_options():
     from mimoq_jax.errors import UserError
     from mimoq_jax.training import LoopOptions
     for name, low in (("seeds", 1), ("steps", 1), ("eval_every", 1), ("eval_episodes", 0),
-                      ("checkpoint_every", 0), ("log_every", 0), ("max_episode_steps", 1)):
+                      ("checkpoint_every", 0), ("log_every", 0), ("record_every", 0),
+                      ("max_episode_steps", 1)):
         if run_setting(name) < low:
             raise UserError(f"--{name} must be >= {low}, got {run_setting(name)}")
     return LoopOptions(
@@ -156,8 +175,29 @@ def loop_options():
         eval_every=run_setting("eval_every"), eval_episodes=run_setting("eval_episodes"),
         max_episode_steps=FLAGS.max_episode_steps,
         checkpoint_every=run_setting("checkpoint_every"), log_every=FLAGS.log_every,
-        status_seconds=FLAGS.status_seconds, resume=FLAGS.resume,
-        q_divergence=FLAGS.q_divergence)
+        status_seconds=FLAGS.status_seconds, record_every=FLAGS.record_every,
+        resume=FLAGS.resume, q_divergence=FLAGS.q_divergence)
+
+
+def flags_used(opts) -> dict:
+    """This program's flags as the run used them, for ``config.json``: the demo's values
+    where it sets them, the record interval a 0 stands for."""
+    from mimoq_jax.training import record_interval
+    used = {f.name: run_setting(f.name)
+            for f in FLAGS.get_flags_for_module(sys.modules[__name__])}
+    return {**used, "record_every": record_interval(opts)}
+
+
+def print_dry_run(configs, grid, opts, spec) -> None:
+    """One JSON line per run: the method in words and every Config field it would use."""
+    import dataclasses
+    import json
+    from mimoq_jax.config import default_preset, method_summary
+    for cfg in configs:
+        print(json.dumps({"env": spec.name, "preset": FLAGS.preset or default_preset(cfg.algo),
+                          "method": method_summary(cfg), "grid": grid, "seeds": opts.seeds,
+                          "steps": opts.steps, "config": dataclasses.asdict(cfg)}),
+              flush=True)
 
 
 def main(argv):
@@ -165,39 +205,52 @@ def main(argv):
     quiet_library_logs()
     from mimoq_jax.chunks import StopRequest
     stop = StopRequest()
-    # Ctrl-C and a scheduler's SIGTERM ask the loop to checkpoint and stop; a second one
-    # only repeats the request, so it cannot cut a checkpoint short.
+    # Ctrl-C and a scheduler's SIGTERM ask the loop to checkpoint and stop (and stop at
+    # once during start-up); a second one only repeats the request, so it cannot cut a
+    # checkpoint short.
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, frame: stop.set(signal.Signals(signum).name))
+        signal.signal(sig, lambda signum, frame: stop.request(signal.Signals(signum).name))
+    current: dict[str, Path | None] = {"out": Path(FLAGS.out) if FLAGS.out else None}
 
     def body() -> None:
         from experiments import train_report
         from mimoq_jax.algorithms import agent_class, make_agent
         from mimoq_jax.run import RunFolder, default_folder
-        from mimoq_jax.training import train
+        from mimoq_jax.training import notice_if_slow, train
         # Everything that can be refused is checked before any data is read or file written.
         opts, spec = loop_options(), env_spec()
         configs = [c for c in build_configs(spec)]
         grid = sweep_grid(agent_class(configs[0].algo))
+        if FLAGS.dry_run:
+            print_dry_run(configs, grid, opts, spec)
+            return
         if FLAGS.out:
             RunFolder(FLAGS.out).check_usable()
         reporter = train_report.PrintReporter(demo=is_demo(), paper_command=PAPER_COMMAND,
                                               tensorboard=FLAGS.tensorboard)
         reporter.start(opts)
-        dataset = load_dataset(spec)
+        with notice_if_slow(reporter.message, "reading the data ...", opts.notice_seconds):
+            dataset = load_dataset(spec)
         base_out = Path(FLAGS.out) if FLAGS.out else default_folder(dataset, configs[0], FLAGS.seed)
-        flag_values = {f.name: f.value for f in FLAGS.get_flags_for_module(sys.argv[0])}
-        for cfg in configs:
-            out = base_out / f"K{cfg.num_members}" if FLAGS.sweep_K else base_out
-            agent = make_agent(cfg, dataset.spec.obs_dim, dataset.spec.act_dim)
+        outs = [base_out / f"K{cfg.num_members}" if FLAGS.sweep_K else base_out
+                for cfg in configs]
+        for out in outs:  # refused before the first trains, not after
+            RunFolder(out).check_usable()
+        flag_values = flags_used(opts)
+        for cfg, out in zip(configs, outs):
+            current["out"] = out
+            agent = make_agent(cfg, dataset.spec.obs_dim, dataset.spec.act_dim, dataset.data)
             reporter.describe(cfg, grid, opts, dataset, out)
             summary = train(agent, dataset, grid, opts, RunFolder(out), reporter, stop,
                             flag_values)
             reporter.final(summary, dataset, out)
 
+    def interrupted(e: KeyboardInterrupt) -> str:
+        from experiments.train_report import interrupted_message
+        return interrupted_message(e, current["out"])
+
     run_reporting(body, verbosity=FLAGS.verbosity, hard_exit_on_interrupt=True,
-                  interrupted="interrupted: last checkpoint written; re-run the same "
-                              "command to resume")
+                  interrupted=interrupted)
 
 
 if __name__ == "__main__":

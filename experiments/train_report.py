@@ -7,9 +7,13 @@ import math
 import sys
 from pathlib import Path
 
+from mimoq_jax.config import method_summary
 from mimoq_jax.errors import UserError
 from mimoq_jax.losses import royston_coefficient
 from mimoq_jax.training import Reporter, Status
+
+# The same name as experiments.plot's figure, so a later plot of the folder replaces it.
+LEARNING_CURVES = "learning_curves.png"
 
 
 def duration(seconds: float) -> str:
@@ -21,6 +25,49 @@ def duration(seconds: float) -> str:
     if seconds < 5400:
         return f"{seconds / 60:.1f} min"
     return f"{seconds / 3600:.1f} h" if seconds < 172800 else f"{seconds / 86400:.1f} days"
+
+
+def status_line(s: Status, first_rate: bool = False) -> str:
+    """One status line. Before a chunk has been timed (the one that compiles) the speed
+    reads ``measuring`` and there is no eta; ``first_rate``: add the whole run's
+    projected time (on the first line that has a rate)."""
+    mean, std, n = s.score
+    score = "-" if n == 0 else f"{mean:.1f} ± {std:.1f}"
+    speed = ("measuring upd/s" if s.updates_per_s is None
+             else f"{s.updates_per_s:,.0f} upd/s")
+    # A figure the agent does not compute (None: BC's critic, a temperature) is left out.
+    parts = [f"step {s.step}/{s.steps}", f"{speed} x {s.rows}"]
+    if s.critic_loss is not None:
+        parts.append(f"critic {s.critic_loss:.3g}")
+    if s.q_mean is not None:
+        parts.append(f"Q {s.q_mean:.3g}")
+    if s.q_spread is not None:
+        parts.append(f"spread {s.q_spread:.3g}"
+                     + ("" if s.q_pi_spread is None else f" (pi {s.q_pi_spread:.3g})"))
+    if s.alpha is not None:
+        parts.append(f"alpha {s.alpha:.3g}")
+    line = " | ".join(parts + [f"score {score}"])
+    if s.eta_seconds is not None and s.step < s.steps:
+        line += f" | eta {duration(s.eta_seconds)}"
+    if s.diverged:
+        line += f" | diverged {s.diverged}/{s.rows}"
+    if first_rate and s.eta_seconds is not None and s.step < s.steps:
+        line += f" (all {s.steps:,} steps at this rate: {duration(s.eta_seconds)} more)"
+    return line
+
+
+def interrupted_message(error: KeyboardInterrupt, folder: Path | None) -> str:
+    """What a stop left behind, read from the run folder itself (``folder``: the run
+    that was going on, None before its folder is known)."""
+    from mimoq_jax.checkpoint import CheckpointManager
+    from mimoq_jax.records import CHECKPOINT_DIR
+    steps = CheckpointManager(folder / CHECKPOINT_DIR).steps() if folder else []
+    at = f" at step {error.step}" if hasattr(error, "step") else ""
+    if not steps:
+        return (f"interrupted{at}: no checkpoint yet (stopped during start-up); re-run the "
+                "same command to start again")
+    return (f"interrupted{at}: newest checkpoint at step {steps[0]} in {folder}; re-run the "
+            "same command to resume from it")
 
 
 def _err(text: str) -> None:
@@ -89,8 +136,7 @@ class PrintReporter(Reporter):
         rows = len(grid) * opts.seeds
         _err(f"{dataset.spec.name}: {dataset.data['rewards'].shape[0]} transitions from "
              f"{dataset.description}; {rows} agent(s) ({len(grid)} sweep point(s) x "
-             f"{opts.seeds} seed(s)); algo={cfg.algo} K={cfg.num_members} "
-             f"hidden={list(cfg.hidden_dims)} batching={cfg.batching}; min of K heads ~ "
+             f"{opts.seeds} seed(s)); {method_summary(cfg)}; min of K heads ~ "
              f"mean - {royston_coefficient(cfg.num_members):.2f} std (Royston); "
              f"evaluated in {dataset.eval_env.gym_id}; run folder {out}")
 
@@ -102,18 +148,9 @@ class PrintReporter(Reporter):
             self.writer.write(kind, recs)
 
     def status(self, s: Status) -> None:
-        mean, std, n = s.score
-        score = "-" if n == 0 else f"{mean:.1f} ± {std:.1f}"
-        line = (f"step {s.step}/{s.steps} | {s.updates_per_s:,.0f} upd/s x {s.rows} | critic "
-                f"{s.critic_loss:.3g} | Q {s.q_mean:.3g} | spread {s.q_spread:.3g} (pi "
-                f"{s.q_pi_spread:.3g}) | alpha {s.alpha:.3g} | score {score} | eta "
-                f"{duration(s.eta_seconds)}")
-        if s.diverged:
-            line += f" | diverged {s.diverged}/{s.rows}"
-        if self.first_status and s.step < s.steps:
-            line += f" (all {s.steps:,} steps at this rate: {duration(s.eta_seconds)} more)"
-        self.first_status = False
-        print(line, flush=True)
+        print(status_line(s, first_rate=self.first_status), flush=True)
+        if s.updates_per_s is not None:
+            self.first_status = False
 
     def final(self, summary: dict, dataset, out: Path) -> None:
         if self.writer is not None:
@@ -136,7 +173,7 @@ class PrintReporter(Reporter):
               f"the policy that collected it {policy_score:.1f} (normalised)")
         from experiments import plot
         try:
-            png = out / "learning_curve.png"
+            png = out / LEARNING_CURVES
             plot.plot_learning_curves(plot.load_runs([str(out)]), png, references={
                 "the demo data's episodes": data_score, "its behaviour policy": policy_score})
             print(f"wrote {png}")

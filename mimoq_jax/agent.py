@@ -8,7 +8,9 @@ sees a seed axis; ``mimoq_jax.seeds`` vmaps it.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+import functools
+import operator
+from typing import Any, Callable
 
 import flax.struct as struct
 import jax
@@ -18,15 +20,24 @@ import optax
 from mimoq_jax import losses
 from mimoq_jax.config import Config
 from mimoq_jax.data.replay import sample_batch
+from mimoq_jax.data.transforms import DataStats
 from mimoq_jax.networks import (TanhGaussianActor, action_log_prob, make_critic,
                                 sample_action, split_members, tile_members)
 
 Params = Any
 Metrics = dict[str, jax.Array]
 
-# Metrics produced by the actor / temperature step, averaged only over the steps that ran it.
-ACTOR_METRICS = ("actor_loss", "alpha_loss", "entropy", "log_likelihood_data", "q_pi_min",
-                 "beta_effective")
+# Metrics produced by MIMO-Q's actor / temperature step (zeros on the steps that skip it) ...
+MIMOQ_ACTOR_METRICS = ("actor_loss", "alpha_loss", "entropy", "log_likelihood_data",
+                       "q_pi_min", "beta_effective")
+# ... and by TD3-BC's delayed actor step (``mimoq_jax.algorithms.td3_bc``).
+TD3BC_ACTOR_METRICS = ("actor_loss", "td3bc_lambda", "td3bc_bc_loss", "td3bc_q_pi")
+# Every agent's actor-step metrics: each reducer (``reduce_metrics``, ``windows``)
+# averages these only over the steps that ran the actor (``policy_updated``).
+# An agent whose actor steps every update (BC, IQL) has ``policy_updated = 1`` throughout.
+ACTOR_METRICS = tuple(dict.fromkeys(MIMOQ_ACTOR_METRICS + TD3BC_ACTOR_METRICS))
+# Metrics whose non-finite value marks a step as broken (``nonfinite`` counts those steps).
+FINITE_METRICS = ("critic_loss", "q_abs_max")
 
 
 @struct.dataclass
@@ -61,11 +72,15 @@ def _adam(lr: float) -> optax.GradientTransformation:
 
 @dataclasses.dataclass(frozen=True)
 class MIMOQ:
-    """Static part of the agent: config, shapes, modules, optimisers. Hashable."""
+    """Static part of the agent: config, shapes, modules, optimisers. Hashable.
+
+    ``stats``: the dataset's transforms (``mimoq_jax.data.transforms``), applied to every
+    batch in ``update`` / ``diagnostics`` and to observations in ``act``; none by default."""
 
     config: Config
     obs_dim: int
     act_dim: int
+    stats: DataStats = DataStats()
 
     def __post_init__(self):
         self.config.validate()
@@ -179,11 +194,12 @@ class MIMOQ:
 
     def _skip_actor_step(self, state: TrainState, batch: dict, key: jax.Array
                          ) -> tuple[TrainState, Metrics]:
-        return state, {name: jnp.zeros((), jnp.float32) for name in ACTOR_METRICS}
+        return state, {name: jnp.zeros((), jnp.float32) for name in MIMOQ_ACTOR_METRICS}
 
     # ----------------------------------------------------------------- update
     def update(self, state: TrainState, batch: dict) -> tuple[TrainState, Metrics]:
         """Critic step; actor + temperature step when ``step % policy_freq == 0``; Polyak."""
+        batch = self.stats.transform_batch(batch)
         key, critic_key, actor_key = jax.random.split(state.key, 3)
         state, critic_info = self._critic_step(state, batch, critic_key)
         do_policy = state.step % self.config.policy_freq == 0
@@ -202,23 +218,14 @@ class MIMOQ:
         ``data`` (a dict of device arrays with the batch keys). Metrics are averaged over
         the steps (actor metrics over the steps that ran the actor); ``q_abs_max`` is the max
         and ``nonfinite`` counts steps whose losses were not finite."""
-
-        def body(state, _):
-            key, sample_key = jax.random.split(state.key)
-            batch = sample_batch(sample_key, data, self.config.batch_size)
-            return self.update(state.replace(key=key), batch)
-
-        state, infos = jax.lax.scan(body, state, None, length=num_steps)
-        return state, reduce_metrics(infos)
+        return scan_updates(self.update, state, data, num_steps, self.config.batch_size)
 
     # --------------------------------------------------------------- acting
     def act(self, actor_params: Params, obs: jax.Array, key: jax.Array | None = None
             ) -> jax.Array:
         """Deterministic ``tanh(mean)`` without a key; a sample from the policy with one."""
-        mean, log_std = self.actor.apply(actor_params, obs)
-        if key is None:
-            return jnp.tanh(mean)
-        return sample_action(key, mean, log_std)[0]
+        mean, log_std = self.actor.apply(actor_params, self.stats.normalize_obs(obs))
+        return tanh_gaussian_action(mean, log_std, key)
 
     def diagnostics(self, state: TrainState, batch: dict, key: jax.Array) -> Metrics:
         """How far the heads disagree, and where the policy has gone. All heads see the
@@ -230,6 +237,7 @@ class MIMOQ:
         distance of the deterministic policy action from the dataset action;
         ``fast_weight_spread`` the std across members of the rank-one fast weights
         relative to their mean magnitude (0 would mean identical members; MIMO only)."""
+        batch = self.stats.transform_batch(batch)
         k = self.config.num_members
         obs = tile_members(batch["observations"], k)
         q_data = self.critic.apply(state.critic_params, obs,
@@ -237,16 +245,8 @@ class MIMOQ:
         mean, log_std = self.actor.apply(state.actor_params, batch["observations"])
         act_pi, _ = sample_action(key, mean, log_std)
         q_pi = self.critic.apply(state.critic_params, obs, tile_members(act_pi, k))
-        spread_data = jnp.mean(jnp.std(q_data, axis=0))
-        spread_pi = jnp.mean(jnp.std(q_pi, axis=0))
-        out = {"q_data_mean": jnp.mean(q_data), "q_data_spread": spread_data,
-               "q_pi_mean": jnp.mean(q_pi), "q_pi_spread": spread_pi,
-               "ood_spread_gap": spread_pi - spread_data, "q_data_max": jnp.max(q_data),
-               "q_data_spread_rel": spread_data / (jnp.mean(jnp.abs(q_data)) + 1e-8),
-               "q_pi_spread_rel": spread_pi / (jnp.mean(jnp.abs(q_pi)) + 1e-8),
-               "q_pi_per_head": jnp.mean(q_pi, axis=1),
-               "action_distance": jnp.mean(jnp.linalg.norm(
-                   jnp.tanh(mean) - batch["actions"], axis=-1)),
+        out = {**q_head_diagnostics(q_data, q_pi),
+               "action_distance": action_distance(jnp.tanh(mean), batch["actions"]),
                "policy_std": jnp.mean(jnp.exp(log_std))}
         spreads = [jnp.mean(jnp.std(w, axis=0)) / (jnp.mean(jnp.abs(w)) + 1e-8)
                    for path, w in jax.tree_util.tree_leaves_with_path(state.critic_params)
@@ -255,8 +255,56 @@ class MIMOQ:
             out["fast_weight_spread"] = jnp.mean(jnp.stack(spreads))
         return out
 
-def reduce_metrics(infos: Metrics) -> Metrics:
-    """Reduce metrics stacked ``(T, ...)`` by a scan to one value each (see ``update_n``)."""
+
+def tanh_gaussian_action(mean: jax.Array, log_std: jax.Array, key: jax.Array | None
+                         ) -> jax.Array:
+    """The action of a tanh-Gaussian policy ``(..., a)``: ``tanh(mean)`` without a key, a
+    sample with one."""
+    if key is None:
+        return jnp.tanh(mean)
+    return sample_action(key, mean, log_std)[0]
+
+
+def q_head_diagnostics(q_data: jax.Array, q_pi: jax.Array) -> Metrics:
+    """How far K Q-heads disagree at dataset actions, ``q_data (K, B)``, and at policy
+    actions, ``q_pi (K, B)``: the std across heads (mean over rows), absolute and relative
+    to mean |Q|, their gap, means, the max on the data, per-head Q at policy actions."""
+    spread_data = jnp.mean(jnp.std(q_data, axis=0))
+    spread_pi = jnp.mean(jnp.std(q_pi, axis=0))
+    return {"q_data_mean": jnp.mean(q_data), "q_data_spread": spread_data,
+            "q_pi_mean": jnp.mean(q_pi), "q_pi_spread": spread_pi,
+            "ood_spread_gap": spread_pi - spread_data, "q_data_max": jnp.max(q_data),
+            "q_data_spread_rel": spread_data / (jnp.mean(jnp.abs(q_data)) + 1e-8),
+            "q_pi_spread_rel": spread_pi / (jnp.mean(jnp.abs(q_pi)) + 1e-8),
+            "q_pi_per_head": jnp.mean(q_pi, axis=1)}
+
+
+def action_distance(policy_actions: jax.Array, actions: jax.Array) -> jax.Array:
+    """Mean L2 distance of the policy's actions ``(B, a)`` from the dataset's ``(B, a)``."""
+    return jnp.mean(jnp.linalg.norm(policy_actions - actions, axis=-1))
+
+
+def scan_updates(update: Callable[[Any, dict], tuple[Any, Metrics]], state: Any, data: dict,
+                 num_steps: int, batch_size: int,
+                 finite: tuple[str, ...] = FINITE_METRICS) -> tuple[Any, Metrics]:
+    """``num_steps`` calls of ``update(state, batch)`` in one ``lax.scan``, each on a batch
+    of ``batch_size`` rows sampled on device from ``data`` with a key split off
+    ``state.key``; metrics reduced by ``reduce_metrics``. Any agent's ``update_n``."""
+
+    def body(state, _):
+        key, sample_key = jax.random.split(state.key)
+        batch = sample_batch(sample_key, data, batch_size)
+        return update(state.replace(key=key), batch)
+
+    state, infos = jax.lax.scan(body, state, None, length=num_steps)
+    return state, reduce_metrics(infos, finite)
+
+
+def reduce_metrics(infos: Metrics, finite: tuple[str, ...] = FINITE_METRICS) -> Metrics:
+    """Reduce metrics stacked ``(T, ...)`` by a scan to one value each (see ``update_n``):
+    ``ACTOR_METRICS`` averaged over the steps with ``policy_updated``, ``q_abs_max`` as a
+    max, the rest as a mean; ``nonfinite`` counts the steps where any of ``finite`` is not
+    finite."""
     policy_steps = jnp.maximum(jnp.sum(infos["policy_updated"]), 1.0)
     out = {}
     for name, values in infos.items():
@@ -266,6 +314,6 @@ def reduce_metrics(infos: Metrics) -> Metrics:
             out[name] = jnp.max(values)
         else:
             out[name] = jnp.mean(values)
-    out["nonfinite"] = jnp.sum(~jnp.isfinite(infos["critic_loss"])
-                               | ~jnp.isfinite(infos["q_abs_max"])).astype(jnp.float32)
+    broken = functools.reduce(operator.or_, [~jnp.isfinite(infos[name]) for name in finite])
+    out["nonfinite"] = jnp.sum(broken).astype(jnp.float32)
     return out

@@ -1,7 +1,8 @@
 """Atomic checkpoints of a (seeded) train state plus a JSON-able side record.
 
-A checkpoint is one ``.npz`` file: the state's leaves in tree order and a JSON blob
-(``extra``: step, metrics bookkeeping, the flags that made the run). It is written to a
+A checkpoint is one ``.npz`` file: the state's leaves in tree order, a strict-JSON blob
+(``extra``: step, divergence and score bookkeeping) and optional named side arrays (the
+training loop's metric windows, kept exactly in binary). It is written to a
 temporary name and renamed, so a killed writer never leaves a half file under the real
 name; a corrupt file (cut short, bad CRC) fails to load and the older one is used.
 """
@@ -18,22 +19,27 @@ from typing import Any
 import jax
 import numpy as np
 
+from mimoq_jax import strict_json
 from mimoq_jax.atomic import atomic_path
 from mimoq_jax.errors import UserError
 
 _NAME = re.compile(r"^ckpt_(\d{10})\.npz$")
+_ARRAY = "aux_"  # prefix of the side arrays' names in the file
 
 
 class CheckpointError(UserError):
     """A checkpoint that cannot be read or does not fit the expected state."""
 
 
-def save_checkpoint(path: str | os.PathLike, state: Any, extra: dict) -> None:
-    """Write ``state`` (any pytree of arrays) and ``extra`` to ``path`` atomically."""
+def save_checkpoint(path: str | os.PathLike, state: Any, extra: dict,
+                    side_arrays: dict[str, np.ndarray] | None = None) -> None:
+    """Write ``state`` (any pytree of arrays), ``extra`` and ``side_arrays`` to ``path``
+    atomically. ``load_checkpoint`` hands the side arrays back as ``extra["arrays"]``."""
     path = Path(path)
     leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
     arrays = {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves)}
-    arrays["extra_json"] = np.frombuffer(json.dumps(extra).encode(), dtype=np.uint8)
+    arrays.update({_ARRAY + k: np.asarray(v) for k, v in (side_arrays or {}).items()})
+    arrays["extra_json"] = np.frombuffer(strict_json.dumps(extra).encode(), dtype=np.uint8)
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **arrays)
         f.flush()
@@ -41,13 +47,15 @@ def save_checkpoint(path: str | os.PathLike, state: Any, extra: dict) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike, template: Any) -> tuple[Any, dict]:
-    """Read a checkpoint into the structure of ``template`` (shapes and dtypes checked)."""
+    """Read a checkpoint into the structure of ``template`` (shapes and dtypes checked);
+    its side arrays, if any, come back as ``extra["arrays"]``."""
     path = Path(path)
     try:
         with np.load(path) as f:
             extra = json.loads(bytes(f["extra_json"]).decode())
             names = sorted(n for n in f.files if n.startswith("leaf_"))
             leaves = [f[n] for n in names]
+            side = {n[len(_ARRAY):]: f[n] for n in f.files if n.startswith(_ARRAY)}
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as e:
         raise CheckpointError(f"{path}: unreadable checkpoint ({e})") from None
     ref_leaves, treedef = jax.tree.flatten(template)
@@ -58,6 +66,8 @@ def load_checkpoint(path: str | os.PathLike, template: Any) -> tuple[Any, dict]:
         if got.shape != np.shape(ref) or got.dtype != np.asarray(ref).dtype:
             raise CheckpointError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, the "
                                   f"run expects {np.asarray(ref).dtype}{list(np.shape(ref))}")
+    if side:
+        extra["arrays"] = side
     return jax.tree.unflatten(treedef, leaves), extra
 
 
@@ -78,10 +88,11 @@ class CheckpointManager:
     def path(self, step: int) -> Path:
         return self.directory / f"ckpt_{step:010d}.npz"
 
-    def save(self, step: int, state: Any, extra: dict) -> Path:
+    def save(self, step: int, state: Any, extra: dict,
+             side_arrays: dict[str, np.ndarray] | None = None) -> Path:
         self.directory.mkdir(parents=True, exist_ok=True)
         path = self.path(step)
-        save_checkpoint(path, state, extra)
+        save_checkpoint(path, state, extra, side_arrays)
         for old in self.steps()[self.keep:]:
             self.path(old).unlink(missing_ok=True)
         return path

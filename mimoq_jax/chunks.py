@@ -8,7 +8,9 @@ loop can cut a chunk at any evaluation or checkpoint step without compiling a ne
 
 The skip is a ``lax.cond`` on an unbatched predicate, so it stays a real branch under
 ``vmap`` too, and the per-step numbers do not depend on how steps are cut into chunks
-(a resumed run equals an uninterrupted one).
+(a resumed run equals an uninterrupted one). A chunk hands back every step's metrics,
+not their mean: ``mimoq_jax.windows`` adds them up over fixed step windows, so the
+records do not depend on the cut either.
 """
 
 from __future__ import annotations
@@ -20,38 +22,15 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from mimoq_jax.agent import ACTOR_METRICS
-
 # Chunk sizes the loop may compile: powers of two. The first is the probe.
 PROBE_STEPS = 256
 CHUNK_SIZES = tuple(2 ** k for k in range(4, 17))
 
 
-def combine_step_metrics(infos: dict, n_active: jax.Array) -> dict:
-    """Per-step metrics ``(T, ...)`` of which the first ``n_active`` rows are real, reduced
-    as ``agent.update_n`` reduces them: actor metrics over the steps that ran the actor,
-    ``q_abs_max`` as a max, ``nonfinite`` as a count, the rest as a mean."""
-    steps = next(iter(infos.values())).shape[0]
-    mask = jnp.arange(steps) < n_active
-    policy = jnp.where(mask, infos["policy_updated"], 0.0)
-    out = {}
-    for name, v in infos.items():
-        m = mask.reshape((-1,) + (1,) * (v.ndim - 1))
-        if name in ACTOR_METRICS:
-            p = policy.reshape(m.shape)
-            out[name] = jnp.sum(jnp.where(m, v * p, 0.0), 0) / jnp.maximum(jnp.sum(policy), 1.0)
-        elif name == "q_abs_max":
-            out[name] = jnp.max(jnp.where(m, v, -jnp.inf), 0)
-        elif name == "nonfinite":
-            out[name] = jnp.sum(jnp.where(m, v, 0.0), 0)
-        else:
-            out[name] = jnp.sum(jnp.where(m, v, 0.0), 0) / jnp.maximum(n_active, 1)
-    return out
-
-
 class MaskedChunks:
     """Stands in for an agent where ``seeds.SeedRunner`` expects one: its ``update_n``
-    takes ``(data, n_active)`` as the data and runs ``n_active <= num_steps`` updates.
+    takes ``(data, n_active)`` as the data, runs ``n_active <= num_steps`` updates and
+    returns every step's metrics ``(num_steps, ...)`` (zeros past ``n_active``).
     Everything else is the wrapped agent's."""
 
     def __init__(self, agent: Any):
@@ -69,8 +48,7 @@ class MaskedChunks:
         def body(s, i):
             return jax.lax.cond(i < n_active, one, skip, s)
 
-        state, infos = jax.lax.scan(body, state, jnp.arange(num_steps))
-        return state, combine_step_metrics(infos, n_active)
+        return jax.lax.scan(body, state, jnp.arange(num_steps))
 
 
 def choose_chunk_size(seconds_per_step: float, target_seconds: float,
@@ -79,6 +57,16 @@ def choose_chunk_size(seconds_per_step: float, target_seconds: float,
     when even that takes longer)."""
     fitting = [s for s in sizes if s * seconds_per_step <= target_seconds]
     return max(fitting) if fitting else min(sizes)
+
+
+def size_cap(intervals: tuple[int, ...], sizes: tuple[int, ...] = CHUNK_SIZES) -> int:
+    """The smallest of ``sizes`` that holds the shortest interval in ``intervals`` (0 =
+    never): chunks are cut at every multiple, so a larger executable would only run
+    skipped steps. The largest size when there is no interval."""
+    shortest = min((i for i in intervals if i > 0), default=None)
+    if shortest is None:
+        return max(sizes)
+    return next((s for s in sorted(sizes) if s >= shortest), max(sizes))
 
 
 def next_chunk_length(step: int, total: int, size: int, every: tuple[int, ...]) -> int:
@@ -92,14 +80,25 @@ def next_chunk_length(step: int, total: int, size: int, every: tuple[int, ...]) 
 
 
 class StopRequest:
-    """Set by a signal handler (a plain attribute: no lock a handler could deadlock on);
-    the loop checks it while it waits for a chunk."""
+    """Set by a signal handler (plain attributes: no lock a handler could deadlock on);
+    the loop checks it while it waits for a chunk. ``armed`` while a loop runs."""
 
     def __init__(self) -> None:
         self.reason: str | None = None
+        self.armed = False
 
     def set(self, reason: str = "stop requested") -> None:
         self.reason = self.reason or reason
+
+    def request(self, reason: str) -> None:
+        """For a signal handler. While a loop runs, ask it to checkpoint and stop. Before
+        (start-up: nothing to checkpoint yet) or after it, stop at once: raise
+        ``KeyboardInterrupt``, so a long start-up does not hold the program. A request
+        after the first only repeats it, so it cannot cut the answer short."""
+        first = self.reason is None
+        self.set(reason)
+        if first and not self.armed:
+            raise KeyboardInterrupt(reason)
 
     def __bool__(self) -> bool:
         return self.reason is not None
@@ -110,11 +109,13 @@ class StopRequested(Exception):
 
 
 class Interrupted(KeyboardInterrupt):
-    """A stop request answered: the last completed state was checkpointed at ``step``."""
+    """A stop request answered at ``step``. ``checkpoint_step``: the run's newest
+    checkpoint (``step`` itself, once any step ran or was resumed), None when there is
+    none yet (stopped while the first chunk compiled)."""
 
-    def __init__(self, step: int, reason: str):
+    def __init__(self, step: int, reason: str, checkpoint_step: int | None = None):
         super().__init__(f"{reason}: stopped at step {step}")
-        self.step = step
+        self.step, self.checkpoint_step = step, checkpoint_step
 
 
 _IN_FLIGHT: set[threading.Thread] = set()

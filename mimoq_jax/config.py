@@ -15,8 +15,11 @@ from typing import Literal, get_args
 CriticKind = Literal["mimo", "ensemble"]
 Batching = Literal["tile", "split"]
 # Every algorithm the harness can train; ``mimoq_jax.algorithms`` maps each to its agent.
-Algo = Literal["mimoq", "sac_n", "edac", "cql", "pbrl"]
+Algo = Literal["mimoq", "sac_n", "edac", "cql", "pbrl", "bc", "td3_bc", "iql"]
 ALGORITHMS: tuple[str, ...] = get_args(Algo)
+# Algorithms whose schedule spans the run: the training program sets their
+# ``lr_decay_steps`` to its --steps unless the flag is given.
+LR_DECAY_ALGOS: tuple[str, ...] = ("iql",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +81,18 @@ class Config:
     pbrl_ood_next_weight: float = 0.1  # penalty weight of the OOD actions at s' (fixed)
     pbrl_num_ood_actions: int = 10  # policy actions sampled per state at s and at s'
     pbrl_prior_scale: float = 0.0  # > 0: PBRL-prior (a fixed random prior ensemble added)
+    # --- data transforms the agent owns (mimoq_jax.data.transforms), any algorithm
+    normalize_states: bool = False  # s -> (s - mean) / (std + 1e-3) of the dataset's states
+    normalize_rewards: bool = False  # r -> r * 1000 / (max - min episode return)
+    # --- TD3-BC (Fujimoto & Gu 2021): deterministic actor, -lambda Q(s, pi(s)) + MSE to a
+    td3bc_alpha: float = 2.5  # lambda = alpha / mean|Q(s, pi(s))| (no gradient)
+    policy_noise: float = 0.2  # std of the target policy smoothing noise ...
+    noise_clip: float = 0.5  # ... clipped to +-noise_clip
+    # --- IQL (Kostrikov et al. 2021): expectile V, Q to r + gamma V(s'), AWR actor
+    iql_expectile: float = 0.7  # tau of the expectile loss of V against min_k Qbar_k
+    iql_temperature: float = 3.0  # beta of exp(beta (Q - V)), locomotion
+    iql_max_weight: float = 100.0  # advantage weights clipped at this
+    lr_decay_steps: int = 1_000_000  # cosine decay of IQL's actor lr over this many steps
 
     def __post_init__(self, critic: CriticKind | None) -> None:
         # dataclasses.replace hands back the derived value it read from the old config:
@@ -132,6 +147,15 @@ class Config:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.cql_temperature <= 0:
             raise ValueError(f"cql_temperature must be > 0, got {self.cql_temperature}")
+        for name in ("td3bc_alpha", "policy_noise", "noise_clip", "iql_temperature"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.iql_expectile < 1.0:
+            raise ValueError(f"iql_expectile must lie in (0, 1), got {self.iql_expectile}")
+        if self.iql_max_weight <= 0:
+            raise ValueError(f"iql_max_weight must be > 0, got {self.iql_max_weight}")
+        if self.lr_decay_steps < 1:
+            raise ValueError(f"lr_decay_steps must be >= 1, got {self.lr_decay_steps}")
         if self.pbrl_ood_decay < 1:
             raise ValueError(f"pbrl_ood_decay must be >= 1 (a decay), got {self.pbrl_ood_decay}")
         for lr_name in ("actor_lr", "critic_lr", "alpha_lr"):
@@ -168,35 +192,57 @@ _AN2021 = "An et al. 2021 (EDAC), appendix table of N and eta per D4RL MuJoCo da
 _CORL_CQL = ("Kumar et al. 2020 CQL(H), settings of CORL's D4RL MuJoCo configs "
              "(alpha 10, 10 actions, no Lagrange, policy lr 3e-5, no entropy backup)")
 _BAI2022 = ("Bai et al. 2022 (PBRL), authors' MuJoCo settings: N 10, beta_in 0.01, beta_ood "
-            "5 -> 1 over 50k steps then decayed to 0.2, policy lr 1e-4")
+            "5 -> 1 over 50k steps, policy lr 1e-4")
+_BAI2022_DECAY = (_BAI2022 + "; then divided by 1.01 per 1000 steps down to 0.2 (the authors "
+                  "decay on medium, medium-replay and random data only)")
+_CORL_KINDS = ("medium", "medium-replay", "medium-expert")  # the kinds CORL has configs for
+_CORL_SACN = "CORL's sac_n configs (N = 500 / 200 / 200 on hopper medium / medium-replay / " \
+             "medium-expert, 20 on walker2d, 10 on halfcheetah)"
+
+_FUJIMOTO2021 = ("Fujimoto & Gu 2021 (TD3+BC), paper's hyper-parameter table and authors' "
+                 "code: alpha 2.5, policy noise 0.2 clipped at 0.5, policy delay 2, tau 5e-3, "
+                 "lr 3e-4, 2 critics, 2 x 256 nets, batch 256, normalised states")
+_KOSTRIKOV2021 = ("Kostrikov et al. 2021 (IQL), paper's appendix and authors' code for "
+                  "MuJoCo locomotion: expectile 0.7, temperature 3.0, weights clipped at "
+                  "100, lr 3e-4 (actor's cosine-decayed over the run), tau 5e-3, 2 Q-nets "
+                  "+ V, 2 x 256 nets, batch 256, rewards x 1000 / episode return range")
+_BC = ("behaviour cloning as the TD3+BC paper's and CORL's BC baseline (Fujimoto & Gu "
+       "2021; Tarasov et al. 2022): deterministic actor, MSE to the data's actions, 2 x 256, "
+       "lr 3e-4, batch 256, normalised states")
+# What TD3-BC and IQL share as published: 2 critics, 2 x 256 nets, Adam 3e-4, tau 5e-3.
+_TWO_CRITICS_256 = {"num_members": 2, "hidden_dims": (256, 256),
+                    "actor_hidden_dims": (256, 256), "actor_lr": 3e-4, "critic_lr": 3e-4,
+                    "tau": 5e-3, "gamma": 0.99, "batch_size": 256}
 
 PRESETS: dict[str, dict[str, dict]] = {
-    # MIMO-Q: the paper searched K in [2, 20] and beta in [0, 1] ([0, 1000] for expert data)
-    # but published neither. K = 10 (the paper's best in its K ablation) everywhere. beta
-    # from the search in BUILD_NOTES.md ("Why MIMO-Q collapsed"): a fixed beta loses its
-    # share of the actor's gradient as Q grows during training, so the presets weigh the
-    # likelihood term by beta * mean|Q| (beta_q_scaled, not in the paper); with that weight
-    # the entropy bonus in the target drove Q and alpha away, so it is off (the paper's
-    # Table 5 "likelihood only" cell). --nobeta_q_scaled --entropy_bonus give the paper's
-    # fixed-beta method back.
+    # MIMO-Q in the paper's form (section 4): the entropy bonus in the target and a fixed
+    # beta. The paper searched K in [2, 20] and beta in [0, 1] ([0, 1000] on expert data)
+    # but published neither; K = 10 is its K ablation's best.
     "mimoq": {
-        "random": {"num_members": 10, "beta": 0.0,
-                   "reason": "ours: no behaviour worth imitating in uniformly random data"},
-        **{kind: {"num_members": 10, "beta": 1.0, "beta_q_scaled": True,
-                  "entropy_bonus": False,
-                  "reason": "search on walker2d-trpo (data 49.5), 10k steps: fixed beta "
-                            "1 / 10 / 100 scored 5.4 / 10.5 / 19.6 (1 and 10 collapsing); "
-                            "beta x mean|Q| 21.4 with the entropy bonus but Q -> -3100, "
-                            "22.3 at 7.5k without it, Q positive"}
-           for kind in ("medium", "medium-replay", "medium-expert", "expert")},
+        "*": {"num_members": 10, "entropy_bonus": True, "beta_q_scaled": False,
+              "reason": "the paper's method: entropy bonus in the target, fixed beta"},
+        "random": {"beta": 0.0, "reason": "paper's range [0, 1]; 0: nothing worth imitating "
+                                          "in uniformly random data"},
+        **{kind: {"beta": 1.0, "reason": "paper's range [0, 1] on non-expert data; its top, "
+                                         "since a weaker fixed weight lost the actor's "
+                                         "gradient to growing Q in our probes (BUILD_NOTES)"}
+           for kind in ("medium", "medium-replay", "medium-expert")},
+        "expert": {"beta": 100.0, "reason": "paper's range [0, 1000] on expert data; 100 "
+                                            "scored best of 1 / 10 / 100 in the walker2d-trpo "
+                                            "probe (BUILD_NOTES)"},
     },
     # SAC-N: this agent with a dense ensemble, beta = 0, the actor every step (An et al.).
     "sac_n": {
         "*": {"beta": 0.0, "policy_freq": 1,
               "reason": "An et al. 2021: SAC with N critics, actor every step"},
-        **{kind: {"num_members": 10, "reason": "N = 10, the paper's MIMO-Q K (An et al. "
-                  "tune N up to 500 per dataset; CORL's sac_n configs)"}
-           for kind in DATASET_KINDS},
+        **{kind: {"num_members": 10, "reason": "no CORL sac_n config for this dataset: N = "
+                  "10 (halfcheetah's, the smallest CORL publishes)"} for kind in DATASET_KINDS},
+        **{f"walker2d-{kind}": {"num_members": 20, "reason": _CORL_SACN} for kind in _CORL_KINDS},
+        **{f"halfcheetah-{kind}": {"num_members": 10, "reason": _CORL_SACN}
+           for kind in _CORL_KINDS},
+        "hopper-medium": {"num_members": 500, "reason": _CORL_SACN},
+        "hopper-medium-replay": {"num_members": 200, "reason": _CORL_SACN},
+        "hopper-medium-expert": {"num_members": 200, "reason": _CORL_SACN},
     },
     "edac": {
         "*": {"beta": 0.0, "policy_freq": 1, "reason": "An et al. 2021: SAC-N + eta term"},
@@ -224,28 +270,99 @@ PRESETS: dict[str, dict[str, dict]] = {
               "cql_num_actions": 10, "cql_lagrange": False, "cql_temperature": 1.0,
               "reason": _CORL_CQL},
         **{kind: {"reason": _CORL_CQL} for kind in DATASET_KINDS},
+        **{f"hopper-{kind}": {"normalize_rewards": True,
+                              "reason": _CORL_CQL + "; its hopper configs also scale rewards "
+                                        "by 1000 / the dataset's return range"}
+           for kind in DATASET_KINDS},
     },
     "pbrl": {
         "*": {"num_members": 10, "beta": 0.0, "policy_freq": 1, "entropy_bonus": False,
               "actor_lr": 1e-4, "alpha_lr": 1e-4, "critic_lr": 3e-4, "pbrl_beta_in": 0.01,
               "pbrl_num_ood_actions": 10, "pbrl_ood_next_weight": 0.1, "reason": _BAI2022},
         **{kind: {"pbrl_ood_start": 5.0, "pbrl_ood_mid": 1.0, "pbrl_ood_min": 0.2,
-                  "reason": _BAI2022} for kind in DATASET_KINDS if kind != "expert"},
+                  "reason": _BAI2022_DECAY} for kind in ("random", "medium", "medium-replay")},
+        "medium-expert": {"pbrl_ood_start": 5.0, "pbrl_ood_mid": 1.0, "pbrl_ood_min": 1.0,
+                          "reason": _BAI2022 + "; then constant 1.0 (the authors do not "
+                                    "decay it on medium-expert data)"},
         "expert": {"pbrl_ood_start": 2.0, "pbrl_ood_mid": 2.0, "pbrl_ood_min": 2.0,
                    "reason": "Bai et al. 2022, authors' code: a constant OOD weight 2.0 on "
                              "expert data (OOD actions are useless there)"},
     },
+    # num_members 1: BC has no critic (the run folder and status line say K1).
+    "bc": {
+        "*": {"num_members": 1, "policy_freq": 1, "actor_hidden_dims": (256, 256),
+              "actor_lr": 3e-4, "batch_size": 256, "normalize_states": True,
+              "normalize_rewards": False, "reason": _BC},
+        **{kind: {"reason": _BC} for kind in DATASET_KINDS},
+    },
+    "td3_bc": {
+        "*": {**_TWO_CRITICS_256, "policy_freq": 2, "td3bc_alpha": 2.5, "policy_noise": 0.2,
+              "noise_clip": 0.5, "normalize_states": True, "normalize_rewards": False,
+              "reason": _FUJIMOTO2021},
+        **{kind: {"reason": _FUJIMOTO2021} for kind in DATASET_KINDS},
+    },
+    "iql": {
+        "*": {**_TWO_CRITICS_256, "policy_freq": 1, "iql_expectile": 0.7,
+              "iql_temperature": 3.0, "iql_max_weight": 100.0, "normalize_states": False,
+              "normalize_rewards": True, "reason": _KOSTRIKOV2021},
+        **{kind: {"reason": _KOSTRIKOV2021} for kind in DATASET_KINDS},
+    },
 }
 
 
-def preset_for(algo: str, dataset: str, env: str | None = None) -> dict:
-    """The preset Config fields of ``algo`` on a D4RL dataset kind (``medium``, ...) in
-    ``env`` (``hopper``, ...; optional): the algorithm's own settings, then the dataset's,
-    then the environment-specific ones where the source tuned per environment. Only
-    Config fields (no ``reason``), so the result can go into ``dataclasses.replace``."""
+# Named settings of an algorithm besides its published ones (``"paper"``, which PRESETS
+# holds): this project's MIMO-Q variant weighs the likelihood term by beta x mean|Q| (no
+# gradient; as TD3+BC scales its BC term, so one beta holds across reward scales) and
+# drops the entropy bonus from the target. Not the paper's method; why it exists and what
+# it costs or wins is in BUILD_NOTES.md and the results campaign.
+VARIANTS: dict[str, dict[str, dict[str, dict]]] = {
+    "mimoq": {"qscaled": {
+        "random": {"num_members": 10, "beta": 0.0,
+                   "reason": "ours: no behaviour worth imitating in uniformly random data"},
+        **{kind: {"num_members": 10, "beta": 1.0, "beta_q_scaled": True,
+                  "entropy_bonus": False,
+                  "reason": "search on walker2d-trpo (data 49.5), 10k steps: fixed beta "
+                            "1 / 10 / 100 scored 5.4 / 10.5 / 19.6 (1 and 10 collapsing); "
+                            "beta x mean|Q| 21.4 with the entropy bonus but Q -> -3100, "
+                            "22.3 at 7.5k without it, Q positive"}
+           for kind in ("medium", "medium-replay", "medium-expert", "expert")},
+    }},
+}
+PAPER_PRESET = "paper"
+# The preset a run gets without ``preset=``; every algorithm not named here: "paper".
+DEFAULT_PRESET: dict[str, str] = {"mimoq": "qscaled"}
+
+
+def preset_names(algo: str) -> tuple[str, ...]:
+    """The presets ``algo`` has: ``"paper"`` (its published settings) and its variants."""
+    return (PAPER_PRESET, *VARIANTS.get(algo, {}))
+
+
+def default_preset(algo: str) -> str:
+    return DEFAULT_PRESET.get(algo, PAPER_PRESET)
+
+
+def _preset_table(algo: str, preset: str | None) -> dict[str, dict]:
     if algo not in PRESETS:
         raise ValueError(f"no presets for algo {algo!r}; known: {', '.join(PRESETS)}")
-    table = PRESETS[algo]
+    name = preset or default_preset(algo)
+    if name == PAPER_PRESET:
+        return PRESETS[algo]
+    if name not in VARIANTS.get(algo, {}):
+        raise ValueError(f"algo {algo!r} has no preset {name!r}; it has: "
+                         f"{', '.join(preset_names(algo))}")
+    return VARIANTS[algo][name]
+
+
+def preset_for(algo: str, dataset: str, env: str | None = None,
+               preset: str | None = None) -> dict:
+    """The preset Config fields of ``algo`` on a D4RL dataset kind (``medium``, ...) in
+    ``env`` (``hopper``, ...; optional): the algorithm's own settings, then the dataset's,
+    then the environment-specific ones where the source tuned per environment. ``preset``
+    names the table (``"paper"`` or a variant of ``preset_names(algo)``; default
+    ``default_preset(algo)``). Only Config fields (no ``reason``), so the result can go
+    into ``dataclasses.replace``."""
+    table = _preset_table(algo, preset)
     if dataset not in DATASET_KINDS:
         raise ValueError(f"no preset for dataset {dataset!r}; known: "
                          f"{', '.join(DATASET_KINDS)}")
@@ -256,8 +373,40 @@ def preset_for(algo: str, dataset: str, env: str | None = None) -> dict:
     return out
 
 
-def preset_reason(algo: str, dataset: str, env: str | None = None) -> str:
-    """Where the preset ``preset_for(algo, dataset, env)`` comes from, in one line."""
-    table = PRESETS[algo]
+def method_preset(algo: str, preset: str | None = None) -> dict:
+    """The settings of ``algo``'s method itself (its ``"*"`` entry), for data of a kind
+    with no per-dataset preset (e.g. Minari's ``simple``)."""
+    out = dict(_preset_table(algo, preset).get("*", {}))
+    out.pop("reason", None)
+    return out
+
+
+def preset_reason(algo: str, dataset: str, env: str | None = None,
+                  preset: str | None = None) -> str:
+    """Where the preset ``preset_for(algo, dataset, env, preset)`` comes from, in one line."""
+    table = _preset_table(algo, preset)
     entry = table.get(f"{env}-{dataset}") if env else None
     return (entry or table.get(dataset) or table.get("*", {})).get("reason", "")
+
+
+# Table 5 of the paper: its four cells, by (entropy bonus in the target, beta > 0).
+TABLE5_CELLS = {(True, True): "entropy + likelihood (the full method)",
+                (True, False): "entropy only", (False, True): "likelihood only",
+                (False, False): "neither"}
+
+
+def method_summary(config: Config) -> str:
+    """What ``config`` runs, in one line: for MIMO-Q the likelihood weight, its scaling and
+    the entropy bonus, and whether that is the paper's method (start-up line, records)."""
+    c = config
+    head = f"{c.algo} K={c.num_members} hidden={list(c.hidden_dims)}"
+    if c.algo != "mimoq":
+        return head
+    beta = f"beta {c.beta:g} x mean|Q| (not in the paper)" if c.beta_q_scaled \
+        else f"beta {c.beta:g} fixed"
+    bonus = "entropy bonus in the target" if c.entropy_bonus else "no entropy bonus"
+    if c.beta_q_scaled:
+        form = "the project's variant, not the paper's method"
+    else:
+        form = f"the paper's form, Table-5 cell: {TABLE5_CELLS[(c.entropy_bonus, c.beta > 0)]}"
+    return f"{head} batching={c.batching}: {beta}, {bonus} -- {form}"

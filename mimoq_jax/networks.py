@@ -1,4 +1,5 @@
-"""Networks: the rank-one layer, the MIMO critic, the naive ensemble critic, the actor.
+"""Networks: the rank-one layer, the MIMO critic, the naive ensemble critic, the actors
+(tanh-Gaussian; deterministic and tanh-mean Gaussian for TD3-BC and IQL), a state value.
 
 Axis convention: member axis first. A critic takes ``obs (K, N, obs_dim)`` and
 ``act (K, N, act_dim)`` -- member k sees row k -- and returns ``q (K, N)``. With ``tile``
@@ -95,14 +96,25 @@ class MIMOCritic(nn.Module):
         return q[..., 0]
 
 
+def _hidden_layers(x: jax.Array, hidden_dims: Sequence[int]) -> jax.Array:
+    """ReLU dense layers (fan-in uniform, bias 0.1). Called inside a module's compact
+    ``__call__``, they are that module's ``Dense_0``, ``Dense_1``, ... in order."""
+    for width in hidden_dims:
+        x = nn.relu(nn.Dense(width, kernel_init=fan_in_uniform, bias_init=hidden_bias)(x))
+    return x
+
+
+def _output_layer(x: jax.Array, features: int) -> jax.Array:
+    """The last dense layer, U(+-3e-3) weights and bias (EDAC / CORL)."""
+    return nn.Dense(features, kernel_init=small_uniform(), bias_init=small_uniform())(x)
+
+
 class _QNet(nn.Module):
     hidden_dims: Sequence[int]
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        for width in self.hidden_dims:
-            x = nn.relu(nn.Dense(width, kernel_init=fan_in_uniform, bias_init=hidden_bias)(x))
-        return nn.Dense(1, kernel_init=small_uniform(), bias_init=small_uniform())(x)[..., 0]
+        return _output_layer(_hidden_layers(x, self.hidden_dims), 1)[..., 0]
 
 
 class EnsembleCritic(nn.Module):
@@ -138,16 +150,53 @@ class TanhGaussianActor(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = obs
-        for width in self.hidden_dims:
-            x = nn.relu(nn.Dense(width, kernel_init=fan_in_uniform, bias_init=hidden_bias)(x))
-        mean = nn.Dense(self.act_dim, kernel_init=small_uniform(), bias_init=small_uniform())(x)
-        log_std = nn.Dense(self.act_dim, kernel_init=small_uniform(),
-                           bias_init=small_uniform())(x)
+        x = _hidden_layers(obs, self.hidden_dims)
+        mean, log_std = _output_layer(x, self.act_dim), _output_layer(x, self.act_dim)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
-def _gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+class DeterministicActor(nn.Module):
+    """``a = tanh(f(s))``: a deterministic policy (TD3-BC's actor), ``(B, o) -> (B, a)``."""
+
+    hidden_dims: Sequence[int]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return jnp.tanh(_output_layer(_hidden_layers(obs, self.hidden_dims), self.act_dim))
+
+
+class GaussianActor(nn.Module):
+    """A Gaussian policy whose mean is squashed by tanh and whose log std is one learned
+    vector for all states (IQL's policy): ``(B, o) -> (mean (B, a), log_std (B, a))``,
+    the log std clipped into ``[log_std_min, log_std_max]``. The distribution itself is
+    not squashed, so a dataset action's log-likelihood needs no inverse tanh."""
+
+    hidden_dims: Sequence[int]
+    act_dim: int
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        mean = jnp.tanh(_output_layer(_hidden_layers(obs, self.hidden_dims), self.act_dim))
+        log_std = self.param("log_std", nn.initializers.zeros, (self.act_dim,))
+        log_std = jnp.clip(log_std, self.log_std_min, self.log_std_max)
+        return mean, jnp.broadcast_to(log_std, mean.shape)
+
+
+class StateValue(nn.Module):
+    """``V(s)``: one dense net on the observation, ``(B, o) -> (B,)`` (IQL's value)."""
+
+    hidden_dims: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return _QNet(self.hidden_dims)(obs)
+
+
+def gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """``log N(u; mean, exp(log_std)^2)`` summed over the last axis: ``(..., a) -> (...)``."""
     z = (u - mean) * jnp.exp(-log_std)
     return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
 
@@ -161,7 +210,7 @@ def sample_action(key: jax.Array, mean: jax.Array, log_std: jax.Array
                   ) -> tuple[jax.Array, jax.Array]:
     """Reparameterised ``a = tanh(mean + std * eps)`` and ``log pi(a|s)`` (summed over dims)."""
     u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
-    return jnp.tanh(u), _gaussian_log_prob(u, mean, log_std) - _tanh_log_det(u)
+    return jnp.tanh(u), gaussian_log_prob(u, mean, log_std) - _tanh_log_det(u)
 
 
 def action_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array,
@@ -170,7 +219,7 @@ def action_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array,
     ``(-1 + eps, 1 - eps)``, so actions at the bounds stay finite."""
     a = jnp.clip(action, -1.0 + eps, 1.0 - eps)
     u = jnp.arctanh(a)
-    return _gaussian_log_prob(u, mean, log_std) - jnp.sum(jnp.log1p(-a**2), axis=-1)
+    return gaussian_log_prob(u, mean, log_std) - jnp.sum(jnp.log1p(-a**2), axis=-1)
 
 
 def make_critic(kind: str, hidden_dims: Sequence[int], num_members: int) -> nn.Module:

@@ -10,10 +10,19 @@ Files of a run folder:
 * ``config.json``: the run's identity (settings, data identity, evaluation settings) plus
   provenance (package versions, git commit, flags). See ``mimoq_jax.run``.
 * ``metrics.jsonl``: one evaluation record per evaluation per agent (``EVAL_KEYS`` plus
-  ``train/<metric>`` and ``diag/<metric>`` at that step).
-* ``train.jsonl``: one training record per status line per agent (``TRAIN_KEYS`` plus
-  ``train/<metric>`` and ``diag/<metric>``; a diagnostic may be a list, e.g. per head).
+  ``train/<metric>``, the means over the steps since the previous evaluation, and
+  ``diag/<metric>`` at that step).
+* ``train.jsonl``: one training record per agent every ``record_every`` steps
+  (``TRAIN_KEYS`` plus ``train/<metric>``, the means over the steps since the previous
+  training record, and ``diag/<metric>``; a diagnostic may be a list, e.g. per head).
+  Windows are fixed in steps, so the records do not depend on how the steps were cut
+  into chunks, nor on a resume (``mimoq_jax.windows``).
 * ``summary.json``: the final scores per sweep point (``final_scores_summary``).
+* ``lock``: held (``flock``) by the process that runs in the folder; it names that
+  process (``mimoq_jax.run.FolderLock``).
+
+Every file is strict JSON: a missing or non-finite number is ``null``
+(``mimoq_jax.strict_json``); a reader takes ``null`` as NaN.
 """
 
 from __future__ import annotations
@@ -21,11 +30,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
+from mimoq_jax import strict_json
 from mimoq_jax.atomic import atomic_path
 from mimoq_jax.stats import finite_mean_std
 
@@ -34,6 +45,7 @@ EVAL_FILE = "metrics.jsonl"
 TRAIN_FILE = "train.jsonl"
 SUMMARY_FILE = "summary.json"
 CHECKPOINT_DIR = "checkpoints"
+LOCK_FILE = "lock"
 
 # Keys every evaluation / training record has (besides train/* and diag/*).
 EVAL_KEYS = ("step", "run", "hparams", "seed_index", "row", "returns", "return_mean",
@@ -90,29 +102,41 @@ def eval_records(step: int, grid: list[dict], seeds: int, returns: np.ndarray,
     return records
 
 
-def train_records(step: int, wall_time: float, updates_per_s: float, grid: list[dict],
-                  seeds: int, diverged: np.ndarray, train: dict, diag: dict) -> list[dict]:
-    """One training record per row (a status line's numbers, for every agent)."""
+def train_records(step: int, wall_time: float, updates_per_s: float | None,
+                  grid: list[dict], seeds: int, diverged: np.ndarray, train: dict,
+                  diag: dict) -> list[dict]:
+    """One training record per row: ``train`` the window's means, ``diag`` at ``step``;
+    ``updates_per_s`` None before a chunk has been timed."""
     return [{"step": step, "wall_time": wall_time, "updates_per_s": updates_per_s,
              **_row_fields(grid, seeds, row), "diverged": bool(diverged[row]),
              **_metric_fields(row, train, diag)}
             for row in range(diverged.shape[0])]
 
 
-def read_jsonl(path: Path) -> list[dict]:
-    """The records of a JSONL file; a line cut short by a kill is skipped."""
+class SkippedRecord(UserWarning):
+    """A JSONL line that is not a record (cut short by a kill, or corrupted)."""
+
+
+def read_jsonl(path: Path, warn: bool = True) -> list[dict]:
+    """The records of a JSONL file. A line that is not a record (one cut short by a kill)
+    is skipped, with a ``SkippedRecord`` warning naming the file and line when ``warn``."""
     records = []
     if not path.is_file():
         return records
-    for line in path.read_text().splitlines():
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
         if not line.strip():
             continue
         try:
             rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
+        except json.JSONDecodeError as e:
+            rec, why = None, f"not JSON: {e.msg}"
+        else:
+            why = "not a record with a step"
         if isinstance(rec, dict) and "step" in rec:
             records.append(rec)
+        elif warn:
+            warnings.warn(SkippedRecord(f"{path}:{number}: skipped a corrupt record ({why})"),
+                          stacklevel=2)
     return records
 
 
@@ -121,16 +145,17 @@ def truncate_jsonl(path: Path, last_step: int) -> None:
     are written again by the resumed run, so none appears twice)."""
     if not path.exists():
         return
-    kept = [json.dumps(r) for r in read_jsonl(path) if r["step"] <= last_step]
+    # Quietly: the line a kill cut short is expected here, and dropped.
+    kept = [strict_json.dumps(r) for r in read_jsonl(path, warn=False)
+            if r["step"] <= last_step]
     with atomic_path(path) as tmp:
         tmp.write_text("".join(line + "\n" for line in kept))
 
 
 def write_json(path: Path, obj: Any) -> None:
-    """``obj`` as indented JSON, atomically."""
+    """``obj`` as indented strict JSON (non-finite numbers as null), atomically."""
     with atomic_path(path) as tmp, open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-        f.write("\n")
+        f.write(strict_json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 # ----------------------------------------------------------------------- divergence
@@ -157,9 +182,13 @@ def divergence_threshold(rewards: np.ndarray, gamma: float, horizon: int) -> flo
 def update_divergence(div: Divergence, train: dict, threshold: float, step: int
                       ) -> tuple[Divergence, np.ndarray]:
     """Mark rows whose chunk had a non-finite step or loss, or ``|Q|`` past ``threshold``.
-    Returns the new state and the rows that diverged in this chunk."""
-    bad = ((np.asarray(train["nonfinite"]) > 0) | ~np.isfinite(train["critic_loss"])
-           | ~(np.asarray(train["q_abs_max"]) <= threshold))
+    Returns the new state and the rows that diverged in this chunk. ``critic_loss`` and
+    ``q_abs_max`` are judged where the agent has them (BC has no critic)."""
+    bad = np.asarray(train["nonfinite"]) > 0
+    if "critic_loss" in train:
+        bad = bad | ~np.isfinite(train["critic_loss"])
+    if "q_abs_max" in train:
+        bad = bad | ~(np.asarray(train["q_abs_max"]) <= threshold)
     newly = bad & ~div.diverged
     return Divergence(div.diverged | bad, np.where(newly, step, div.step)), newly
 

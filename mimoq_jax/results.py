@@ -5,6 +5,11 @@ records of ``train.jsonl``. Tables group runs by algorithm, dataset and hyper-pa
 and put algorithms side by side; the paper's Table 2 number stands beside ours only for
 genuine D4RL data (``config.json``'s ``source == "d4rl"``), and a setting whose every seed
 diverged reads "diverged", not a blank.
+
+Run folders nested under a root are found (``<root>/<row>/<set>/seed<i>``, the results
+campaign's layout); ``merge_seed_folders`` makes one ``Run`` per ``<row>/<set>`` of its
+``seed<i>`` folders, and ``campaign_markdown`` tables them per set beside the data's own
+level (``DataLevel``: the behaviour policy's normalised return, per part for a mixed set).
 """
 
 from __future__ import annotations
@@ -15,11 +20,11 @@ import math
 import re
 from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from mimoq_jax import records
-from mimoq_jax.data import dataset_returns, load_d4rl
 from mimoq_jax.data.envs import DATASETS, ENVS
 from mimoq_jax.errors import UserError
 from mimoq_jax.stats import finite_mean_std
@@ -64,6 +69,10 @@ class Run:
     scores: np.ndarray
     final: dict[int, dict]
     train: list[dict] = dataclasses.field(default_factory=list)
+    # Set for a campaign run merged from ``<row>/<set>/seed<i>`` folders: ``folder`` is then
+    # its first seed's folder (the one whose ``config.json`` describes the row).
+    row: str | None = None
+    set_name: str | None = None
 
     @property
     def env(self) -> str:
@@ -114,7 +123,11 @@ def order_key(env_name: str) -> tuple:
 
 def metric_folders(run_dir: Path) -> list[Path]:
     """The folders under ``run_dir`` holding evaluation records: itself, then ``K<k>/``
-    sub-folders in increasing k."""
+    sub-folders in increasing k; failing both, every folder below it that holds them
+    (a root of run folders), in path order."""
+    if run_dir.is_file():
+        raise UserError(f"{run_dir}: is a file, not a run folder; give the folder that holds "
+                        f"{records.EVAL_FILE} (e.g. {run_dir.parent})")
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: no such run folder")
     found = [run_dir] if (run_dir / records.EVAL_FILE).is_file() else []
@@ -122,9 +135,28 @@ def metric_folders(run_dir: Path) -> list[Path]:
             and (p / records.EVAL_FILE).is_file()]
     found += sorted(subs, key=lambda p: int(p.name[1:]))
     if not found:
+        found = nested_run_folders(run_dir)
+    if not found:
         raise UserError(f"{run_dir}: not a run folder (no {records.EVAL_FILE}, nor "
-                        f"K<k>/{records.EVAL_FILE})")
+                        f"K<k>/{records.EVAL_FILE}, nor any run folder below it)")
     return found
+
+
+def nested_run_folders(root: Path) -> list[Path]:
+    """Every folder below ``root`` holding evaluation records, skipping hidden folders (a
+    copy still being made is a hidden temporary folder) and checkpoints."""
+    found = []
+    for path in root.rglob(records.EVAL_FILE):
+        rel = path.parent.relative_to(root).parts
+        if path.is_file() and not any(p.startswith(".") or p == records.CHECKPOINT_DIR
+                                      for p in rel):
+            found.append(path.parent)
+    return sorted(found, key=lambda p: [_natural(x) for x in p.relative_to(root).parts])
+
+
+def _natural(part: str) -> tuple:
+    """``seed10`` after ``seed9``: digit runs compare as numbers."""
+    return tuple(int(x) if x.isdigit() else x for x in re.split(r"(\d+)", part))
 
 
 def _folder_facts(folder: Path) -> tuple[str, str, str]:
@@ -143,27 +175,191 @@ def _folder_facts(folder: Path) -> tuple[str, str, str]:
     return str(cfg.get("env") or ident.get("env") or "unknown"), str(algo), str(source)
 
 
-def data_own_score(folder: Path) -> float | None:
-    """The normalised mean return of the complete episodes in the run's own dataset file
-    (what its behaviour policy scored on that data), or None when the file named in
-    ``config.json`` is not readable here (a Minari id, a moved file)."""
+def run_config(folder: Path) -> dict:
+    """A run folder's ``config.json`` ({} when absent or unreadable)."""
     try:
         cfg = json.loads((folder / records.CONFIG_FILE).read_text())
-        path = Path(cfg["identity"]["data"]["path"])
-        lo, hi = cfg["ref_scores"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError):
-        return None
-    if not path.is_file():
-        return None
-    try:
-        data = load_d4rl(path)
-    except UserError:
-        return None
-    ends = np.flatnonzero(np.logical_or(data["terminals"] > 0, data["timeouts"] > 0))
-    returns = dataset_returns(data)[:ends.size]  # complete episodes only
+    except (OSError, json.JSONDecodeError):
+        return {}
+    return cfg if isinstance(cfg, dict) else {}
+
+
+def _dig(obj: Any, *keys: str) -> Any:
+    for k in keys:
+        obj = obj.get(k) if isinstance(obj, dict) else None
+    return obj
+
+
+def data_own_score(folder: Path) -> float | None:
+    """The normalised mean return of the complete episodes in the run's own dataset file
+    (what its behaviour policy scored on that data), or None when neither the file named
+    in ``config.json`` nor a stored level of it is readable here (a Minari id, a moved
+    file)."""
+    level = run_data_level(folder)
+    return None if level is None else level.score
+
+
+# ------------------------------------------------------------------ the data's own level
+
+
+# Where a results root keeps the data's levels (``<root>/data_levels/<file stem>.json``),
+# so its tables can be made where the data files are not.
+DATA_LEVELS_DIR = "data_levels"
+
+
+@dataclasses.dataclass(frozen=True)
+class DataPart:
+    """One part of a mixed dataset, as its file's ``policies`` attribute lists it."""
+
+    name: str  # as the file names it, e.g. ppo_Hopper@0.5
+    role: str  # policy, noisy or random
+    fraction: float  # of the transitions
+    transitions: int
+    episodes: int  # complete ones
+    score: float | None  # normalised mean return of its complete episodes
+
+
+@dataclasses.dataclass(frozen=True)
+class DataLevel:
+    """What the data's own behaviour scored: the normalised mean return of the file's
+    complete episodes (a trailing cut-off one left out), and of each part's."""
+
+    file: str
+    sha256: str | None
+    score: float | None
+    episodes: int
+    parts: tuple[DataPart, ...] = ()
+
+    @property
+    def reference(self) -> tuple[str, float] | None:
+        """(label, score) of the line to beat: for a mixed set its best part's, since its
+        mean over short failed episodes says little; else the whole file's."""
+        if len(self.parts) > 1:
+            best = max((p for p in self.parts if p.score is not None),
+                       key=lambda p: p.score, default=None)
+            if best is not None:
+                return f"data: {best.role} part ({best.name})", best.score
+        return None if self.score is None else ("data's own episodes", self.score)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, obj: dict) -> "DataLevel":
+        parts = tuple(DataPart(**p) for p in obj.get("parts", ()))
+        return cls(str(obj["file"]), obj.get("sha256"), obj.get("score"),
+                   int(obj.get("episodes", 0)), parts)
+
+
+def complete_episode_returns(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Returns of the episodes that end (terminal or timeout) within the rows given; rows
+    after the last end (a cut-off episode) are left out."""
+    idx = np.flatnonzero(ends)
+    if not idx.size:
+        return np.zeros(0)
+    sums = np.concatenate([[0.0], np.cumsum(np.asarray(rewards, np.float64))])
+    starts = np.concatenate([[0], idx[:-1] + 1]).astype(int)
+    return sums[idx + 1] - sums[starts]
+
+
+def part_role(name: str) -> str:
+    """A part's role from its name: the mixed sets name their parts ``<policy>``,
+    ``<policy>@<noise std>`` and ``random``."""
+    if name.startswith("random"):
+        return "random"
+    return "noisy" if "@" in name or "noise" in name else "policy"
+
+
+def _normalised(returns: np.ndarray, ref: tuple[float, float]) -> float | None:
     if not returns.size:
         return None
+    lo, hi = ref
     return float(100.0 * (np.mean(returns) - lo) / (hi - lo))
+
+
+def _parts_attr(raw: Any) -> list[tuple[str, float]]:
+    """The ``policies`` attribute, ``[[name, fraction], ...]`` as JSON; [] when absent or
+    not of that shape."""
+    try:
+        parts = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
+        return [(str(n), float(f)) for n, f in parts]
+    except (TypeError, ValueError, AttributeError):
+        return []
+
+
+def data_level(path: Path, ref_scores: tuple[float, float],
+               sha256: str | None = None) -> DataLevel | None:
+    """The data's own level of a D4RL-layout file; its parts' when its ``policies``
+    attribute lists them in storage order with their transition fractions. None when the
+    file cannot be read as one."""
+    import h5py
+    try:
+        with h5py.File(path, "r") as f:
+            rewards = np.asarray(f["rewards"][:], np.float64).reshape(-1)
+            ends = (np.asarray(f["terminals"][:]).reshape(-1) != 0) | (
+                np.asarray(f["timeouts"][:]).reshape(-1) != 0)
+            parts_attr = _parts_attr(f.attrs.get("policies"))
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    if rewards.shape != ends.shape:
+        return None
+    whole = complete_episode_returns(rewards, ends)
+    parts = []
+    total = sum(f for _, f in parts_attr)
+    if len(parts_attr) > 1 and total > 0:
+        bounds = np.round(np.cumsum([0.0] + [f for _, f in parts_attr]) / total
+                          * rewards.size).astype(int)
+        for (name, fraction), a, b in zip(parts_attr, bounds[:-1], bounds[1:]):
+            returns = complete_episode_returns(rewards[a:b], ends[a:b])
+            parts.append(DataPart(name, part_role(name), fraction, int(b - a),
+                                  int(returns.size), _normalised(returns, ref_scores)))
+    return DataLevel(Path(path).name, sha256, _normalised(whole, ref_scores), int(whole.size),
+                     tuple(parts))
+
+
+def save_data_level(root: Path, level: DataLevel) -> Path:
+    """Store ``level`` under a results root, for tables made where the file is not."""
+    path = Path(root) / DATA_LEVELS_DIR / f"{Path(level.file).stem}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    records.write_json(path, level.to_json())
+    return path
+
+
+def stored_data_level(folder: Path, file: str, sha256: str | None) -> DataLevel | None:
+    """A level stored under ``folder`` or one of its parents for this file (the content
+    hash decides where both sides have one)."""
+    for parent in (folder, *folder.parents):
+        store = parent / DATA_LEVELS_DIR
+        if not store.is_dir():
+            continue
+        for path in sorted(store.glob("*.json")):
+            try:
+                level = DataLevel.from_json(json.loads(path.read_text()))
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+            same = (level.sha256 == sha256 if level.sha256 and sha256
+                    else level.file == file)
+            if same:
+                return level
+    return None
+
+
+def run_data_level(folder: Path) -> DataLevel | None:
+    """The data's own level of a run: from the file ``config.json`` names when it is
+    readable here, else a stored one, else None."""
+    cfg = run_config(folder)
+    path, sha = _dig(cfg, "identity", "data", "path"), _dig(cfg, "identity", "data", "sha256")
+    if not isinstance(path, str):
+        return None
+    try:
+        lo, hi = (float(x) for x in cfg["ref_scores"])
+    except (KeyError, TypeError, ValueError):
+        lo = hi = None
+    if lo is not None and hi != lo and Path(path).is_file():
+        level = data_level(Path(path), (lo, hi), sha)
+        if level is not None:
+            return level
+    return stored_data_level(folder, Path(path).name, sha)
 
 
 def _score(rec: dict) -> float:
@@ -201,14 +397,59 @@ def load_folder(folder: Path, label: str) -> list[Run]:
 
 
 def load_runs(run_dirs: list[str]) -> list[Run]:
-    """All runs of all RUN_DIRs (``K<k>`` sub-folders labelled ``RUN_DIR/K<k>``)."""
+    """All runs of all RUN_DIRs (a folder below one labelled ``RUN_DIR/<its path below>``,
+    e.g. ``RUN_DIR/K<k>``)."""
     runs = []
     for arg in run_dirs:
         base = Path(arg)
         for folder in metric_folders(base):
-            label = arg.rstrip("/") if folder == base else f"{arg.rstrip('/')}/{folder.name}"
+            label = (arg.rstrip("/") if folder == base
+                     else f"{arg.rstrip('/')}/{folder.relative_to(base).as_posix()}")
             runs.extend(load_folder(folder, label))
     return runs
+
+
+SEED_FOLDER = re.compile(r"seed(\d+)")
+
+
+def _seed_folder_index(run: Run) -> int | None:
+    """``i`` for a single-seed, unswept run in a folder ``seed<i>`` (the campaign's)."""
+    m = SEED_FOLDER.fullmatch(run.folder.name)
+    if m and run.run == "default" and run.seeds.size == 1 and run.label.endswith(
+            "/" + run.folder.name):
+        return int(m.group(1))
+    return None
+
+
+def merge_seed_folders(runs: list[Run]) -> list[Run]:
+    """One run per ``<row>/<set>`` of the ``<row>/<set>/seed<i>`` folders among ``runs``
+    (seed index ``i``, ``row`` and ``set_name`` from the path); other runs as they are,
+    in their order. Folders of one parent that disagree on env or algorithm stay apart."""
+    groups: OrderedDict[Any, list[tuple[int, Run]]] = OrderedDict()
+    for r in runs:
+        i = _seed_folder_index(r)
+        key = (r.folder.parent, r.env_name, r.algo) if i is not None else id(r)
+        groups.setdefault(key, []).append((i, r))
+    return [members[0][1] if members[0][0] is None else _merged(members)
+            for members in groups.values()]
+
+
+def _merged(members: list[tuple[int, Run]]) -> Run:
+    members = sorted(members, key=lambda m: m[0])
+    first = members[0][1]
+    steps = np.array(sorted({int(s) for _, r in members for s in r.steps}))
+    t_of = {s: t for t, s in enumerate(steps)}
+    scores = np.full((steps.size, len(members)), np.nan)
+    final, train = {}, []
+    for j, (i, r) in enumerate(members):
+        scores[[t_of[int(s)] for s in r.steps], j] = r.scores[:, 0]
+        final[i] = next(iter(r.final.values()), {})
+        train += [{**rec, "seed_index": i} for rec in r.train]
+    parent = first.label[:-len(first.folder.name) - 1]
+    return dataclasses.replace(
+        first, label=parent, steps=steps, seeds=np.array([i for i, _ in members]),
+        scores=scores, final=final, train=train, row=first.folder.parent.parent.name,
+        set_name=first.folder.parent.name)
 
 
 def mean_std_over_seeds(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -327,16 +568,154 @@ def per_run_table(runs: list[Run]) -> str:
     return "\n".join(lines)
 
 
+# --------------------------------------------------------------- the campaign's tables
+
+
+def _fmt1(value: float | None) -> str:
+    """One decimal; ``—`` for none; no ``-0.0`` (a random part's level rounds to it)."""
+    if value is None or not math.isfinite(value):
+        return "—"
+    text = f"{value:.1f}"
+    return "0.0" if text == "-0.0" else text
+
+
+def best_evaluation(run: Run) -> tuple[float, int] | None:
+    """(mean over live seeds, step) at the evaluation where that mean is highest."""
+    mean, _ = mean_std_over_seeds(run.scores)
+    if not np.isfinite(mean).any():
+        return None
+    t = int(np.nanargmax(mean))
+    return float(mean[t]), int(run.steps[t])
+
+
+def _nets(config: dict) -> str:
+    """``2×256`` (critic and actor alike) or ``critic 2×256, actor 3×256``."""
+    def size(dims: Any) -> str:
+        dims = list(dims or [])
+        if not dims:
+            return "?"
+        return f"{len(dims)}×{dims[0]}" if len(set(dims)) == 1 else "×".join(map(str, dims))
+    critic, actor = size(config.get("hidden_dims")), size(config.get("actor_hidden_dims"))
+    return critic if critic == actor else f"critic {critic}, actor {actor}"
+
+
+@dataclasses.dataclass(frozen=True)
+class _SetFacts:
+    """What a set's section header says, from its runs' records."""
+
+    file: str
+    env: str
+    gym_id: str
+    level: DataLevel | None
+
+
+def _set_facts(runs: list[Run]) -> _SetFacts:
+    cfg = run_config(runs[0].folder)
+    path = _dig(cfg, "identity", "data", "path")
+    level = next((lvl for lvl in (run_data_level(r.folder) for r in runs) if lvl), None)
+    return _SetFacts(Path(path).name if isinstance(path, str) else "?", runs[0].env_name,
+                     str(_dig(cfg, "identity", "evaluation", "env", "gym_id") or "?"), level)
+
+
+def data_level_text(level: DataLevel | None) -> str:
+    """The data's own level in words: the whole file's, then each part's."""
+    if level is None:
+        return ("The data's own level: not available (its file is not readable here and "
+                "no level of it is stored).")
+    text = (f"The data's own level (D4RL-normalised mean return of its complete episodes): "
+            f"**{_fmt1(level.score)}** over {level.episodes} episodes")
+    if len(level.parts) > 1:
+        text += "; its parts, in storage order: " + "; ".join(
+            f"{p.role} `{p.name}` ({100 * p.fraction:.0f} % of transitions, "
+            f"{p.episodes} episodes) **{_fmt1(p.score)}**" for p in level.parts)
+    return text + "."
+
+
+def _budget(run: Run, budget: int | None, most: int) -> str:
+    reached = int(run.steps[-1])
+    text = f"{reached:,}" if budget in (None, reached) else f"{reached:,} of {budget:,}"
+    return text + (" (reduced)" if (budget or reached) < most else "")
+
+
+def campaign_set_table(runs: list[Run]) -> str:
+    """One set's rows: final mean ± std over the live seeds, best evaluation and its step,
+    the steps reached (``reduced`` below the set's largest budget), nets, K."""
+    configs = {id(r): run_config(r.folder) for r in runs}
+    budgets = {id(r): configs[id(r)].get("steps") for r in runs}
+    most = max(int(budgets[id(r)] or r.steps[-1]) for r in runs)
+    lines = ["| row | algo | final (mean ± std) | seeds | best eval (mean) | best at step "
+             "| steps | nets | K |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |"]
+    for r in sorted(runs, key=lambda r: r.row or ""):
+        cfg = _dig(configs[id(r)], "identity", "config") or {}
+        best = best_evaluation(r)
+        n = finite_mean_std(r.final_scores)[2]
+        lines.append(
+            f"| {r.row} | {r.algo} | {fmt_score(r)} | {n}/{r.seeds.size} | "
+            f"{_fmt1(best[0]) if best else '—'} | {f'{best[1]:,}' if best else '—'} | "
+            f"{_budget(r, budgets[id(r)], most)} | {_nets(cfg)} | "
+            f"{cfg.get('num_members', '?')} |")
+    return "\n".join(lines)
+
+
+def campaign_sets(runs: list[Run]) -> OrderedDict[str, list[Run]]:
+    """Campaign runs by set, sets in env-and-dataset order."""
+    by_set: dict[str, list[Run]] = {}
+    for r in runs:
+        by_set.setdefault(r.set_name or "?", []).append(r)
+    return OrderedDict(sorted(by_set.items(),
+                              key=lambda kv: (order_key(kv[1][0].env_name), kv[0])))
+
+
+def campaign_overview(sets: OrderedDict[str, list[Run]], facts: dict[str, _SetFacts]) -> str:
+    """Rows x sets, the final mean ± std, under the data's line to beat."""
+    rows = sorted({r.row or "?" for runs in sets.values() for r in runs})
+    lines = ["| row | " + " | ".join(sets) + " |", "| --- |" + " ---: |" * len(sets)]
+    refs = [facts[s].level.reference if facts[s].level else None for s in sets]
+    lines.append("| *data (best part)* | " + " | ".join(
+        f"*{_fmt1(ref[1])}*" if ref else "—" for ref in refs) + " |")
+    for row in rows:
+        cells = []
+        for runs in sets.values():
+            mine = [r for r in runs if r.row == row]
+            cells.append(f"{fmt_score(mine[0])} (n={mine[0].seeds.size})" if mine else "")
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def campaign_markdown(runs: list[Run]) -> list[str]:
+    """The campaign's section of ``results.md``: an overview, then one section per set."""
+    sets = campaign_sets(runs)
+    facts = {name: _set_facts(mine) for name, mine in sets.items()}
+    out = ["## Campaign: every row on every set", "",
+           "Normalised score at the final evaluation, mean ± std (ddof 0) over the seeds "
+           "that did not diverge (n = seeds run); *data*: the behaviour policy's own level "
+           "on that file (a mixed set's best part).", "",
+           campaign_overview(sets, facts), ""]
+    for name, mine in sets.items():
+        f = facts[name]
+        out += [f"### {name}: `{f.file}`, `--env={f.env}`, evaluated in {f.gym_id}", "",
+                data_level_text(f.level), "", campaign_set_table(mine), ""]
+    return out
+
+
 def results_markdown(runs: list[Run], env_table: bool) -> str:
-    """The whole ``results.md``."""
+    """The whole ``results.md``: campaign runs (merged ``seed<i>`` folders) per set, the
+    others as Table 2, then every run."""
+    campaign = [r for r in runs if r.set_name]
+    others = [r for r in runs if not r.set_name]
+    table2 = [] if not others else [
+        "## Table 2", "", table2_grid(others) if env_table else table2_rows(others), "",
+        *averages(others), ""]
+    paper = (" `paper (D4RL)`: the paper's Table 2 \"OURS\" (3M steps, 4 seeds), shown "
+             "only for runs on D4RL's own data (`data` = d4rl).") if others else ""
     return "\n".join([
         "# Results", "",
         "Normalised score at each run's final evaluation: mean ± std (population, ddof 0) "
         "over the seeds that did not diverge; `seeds` = those / all; `diverged` where none "
-        "is left. `paper (D4RL)`: the paper's Table 2 \"OURS\" (3M steps, 4 seeds), shown "
-        "only for runs on D4RL's own data (`data` = d4rl).", "",
-        "## Table 2", "", table2_grid(runs) if env_table else table2_rows(runs), "",
-        *averages(runs), "",
+        "is left." + paper, "",
+        *(campaign_markdown(campaign) if campaign else []),
+        *table2,
         "## Per run", "",
         "Diagnostics at the final evaluation over the live seeds: Q spreads (std across "
         "heads) on dataset actions and on policy actions, and their gap, averaged; max abs "

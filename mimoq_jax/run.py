@@ -6,18 +6,24 @@ evaluation settings -- is written into ``config.json`` when the run starts; open
 folder again with a different identity is refused with one line naming what differs,
 so a real dataset never resumes a demo's checkpoint. Provenance (package versions, git
 commit, flags) is recorded beside it but not compared: a resumed run may use a newer jax.
+
+A folder is also owned by one process at a time (``FolderLock``): a second process with
+the same folder is refused, naming the first, before it reads or writes anything there.
 """
 
 from __future__ import annotations
 
+import fcntl
 import importlib.metadata
 import json
 import os
+import socket
 import subprocess
+import time
 from pathlib import Path
 from typing import Any, Iterable
 
-from mimoq_jax import records
+from mimoq_jax import records, strict_json
 from mimoq_jax.checkpoint import CheckpointManager
 from mimoq_jax.errors import UserError
 
@@ -78,13 +84,104 @@ def default_folder(dataset: Any, config: Any, seed: int, root: str = "runs") -> 
                          f"-s{seed}")
 
 
+class FolderBusy(UserError):
+    """The run folder is held by another process (or another ``RunFolder`` here)."""
+
+
+def _holder_record() -> dict:
+    return {"pid": os.getpid(), "host": socket.gethostname(),
+            "started": time.strftime("%Y-%m-%d %H:%M:%S %z")}
+
+
+def _describe_holder(fd: int) -> str:
+    """What the lock file says about the process holding it."""
+    try:
+        holder = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
+        return (f"pid {int(holder['pid'])} on {holder['host']}, started "
+                f"{holder['started']}")
+    except (OSError, ValueError, KeyError, TypeError):
+        return "pid unknown: the lock file does not say"  # caught mid-write
+
+
+class FolderLock:
+    """An exclusive ``flock`` on one file, held from ``acquire`` to ``release``.
+
+    The kernel drops a ``flock`` when its holder exits by any means (SIGKILL included),
+    so a lock left behind by a dead process never blocks a later run; the file itself
+    stays, naming its last holder (pid, host, start time) for the refusal message."""
+
+    def __init__(self, path: Path, folder: Path):
+        self.path, self.folder = path, folder
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def _busy(self, fd: int) -> FolderBusy:
+        return FolderBusy(f"--out {self.folder}: in use by another run ({_describe_holder(fd)}); "
+                          "wait for it to end or stop it, or use another --out")
+
+    def check_free(self) -> None:
+        """Raise ``FolderBusy`` when another holder has the lock; creates nothing."""
+        if self.held or not self.path.is_file():
+            return
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except OSError:
+            return  # unreadable: ``acquire`` will say why
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        except BlockingIOError:
+            raise self._busy(fd) from None
+        finally:
+            os.close(fd)
+
+    def acquire(self) -> None:
+        """Take the lock (the folder must exist) and write this process into the file;
+        ``FolderBusy`` naming the holder when another has it."""
+        if self.held:
+            return
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            busy = self._busy(fd)
+            os.close(fd)
+            raise busy from None
+        # Truncated only now: opening must not erase what the holder wrote.
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (strict_json.dumps(_holder_record()) + "\n").encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the only descriptor drops the flock
+            self._fd = None
+
+
 class RunFolder:
-    """The files of one run under ``path`` (names in ``mimoq_jax.records``)."""
+    """The files of one run under ``path`` (names in ``mimoq_jax.records``).
+
+    ``open`` takes the folder's lock and ``close`` gives it back (also a context
+    manager); the process exiting gives it back too."""
 
     def __init__(self, path: str | os.PathLike, keep_checkpoints: int = 2):
         self.path = Path(path)
         self.checkpoints = CheckpointManager(self.path / records.CHECKPOINT_DIR,
                                              keep=keep_checkpoints)
+        self.lock = FolderLock(self.path / records.LOCK_FILE, self.path)
+
+    def __enter__(self) -> "RunFolder":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Give the folder back to other processes."""
+        self.lock.release()
 
     @property
     def config_path(self) -> Path:
@@ -99,8 +196,9 @@ class RunFolder:
         return self.path / records.TRAIN_FILE
 
     def check_usable(self) -> None:
-        """Refuse a path that is a file, or a non-empty folder that is not a run folder
-        (holds no ``config.json``), before anything is read or written."""
+        """Refuse a path that is a file, a non-empty folder that is not a run folder
+        (holds no ``config.json``), or a folder another process holds, before anything is
+        read or written."""
         if self.path.exists() and not self.path.is_dir():
             raise UserError(f"--out {self.path}: is a file, not a run folder")
         existing = next(p for p in (self.path, *self.path.parents) if p.exists())
@@ -108,17 +206,33 @@ class RunFolder:
             raise UserError(f"--out {self.path}: {existing} is a file, not a folder")
         if not os.access(existing, os.W_OK):
             raise UserError(f"--out {self.path}: {existing} is not writable")
+        if self.path.is_dir():
+            self.lock.check_free()
         if self.path.is_dir() and not self.config_path.is_file():
-            if any(p.name != records.CHECKPOINT_DIR for p in self.path.iterdir()):
+            ours = (records.CHECKPOINT_DIR, records.LOCK_FILE)
+            if any(p.name not in ours for p in self.path.iterdir()):
                 raise UserError(f"--out {self.path}: a folder that holds other files and no "
                                 f"{records.CONFIG_FILE}: not a run folder; name a new one")
 
     def open(self, identity: dict, provenance: dict) -> None:
-        """Create the folder or re-open the same run's; write ``config.json``.
+        """Create the folder or re-open the same run's, take its lock (held until
+        ``close``) and write ``config.json``.
 
-        Raises ``UserError`` when the folder holds another run (naming what differs) or
-        cannot be written."""
+        Raises ``UserError`` when the folder holds another run (naming what differs), is
+        in use by another process (``FolderBusy``, naming it) or cannot be written."""
         self.check_usable()
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self.lock.acquire()
+        except OSError as e:
+            raise UserError(f"--out {self.path}: cannot write ({e.strerror or e})") from None
+        try:
+            self._check_identity_and_write(identity, provenance)
+        except BaseException:
+            self.close()
+            raise
+
+    def _check_identity_and_write(self, identity: dict, provenance: dict) -> None:
         if self.config_path.is_file():
             try:
                 old = json.loads(self.config_path.read_text())
@@ -128,14 +242,13 @@ class RunFolder:
             if not isinstance(old, dict) or "identity" not in old:
                 raise UserError(f"{self.config_path}: written by an older version (no "
                                 "identity record); use another --out")
-            now = json.loads(json.dumps(identity))
+            now = json.loads(strict_json.dumps(identity))  # as written: NaN as null
             diff = identity_differences(old["identity"], now)
             if diff:
                 more = f" (and {len(diff) - 3} more)" if len(diff) > 3 else ""
                 raise UserError(f"{self.path} holds another run ({'; '.join(diff[:3])}{more}); "
                                 "use another --out")
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
             records.write_json(self.config_path, {"identity": identity, **provenance})
         except OSError as e:
             raise UserError(f"--out {self.path}: cannot write ({e.strerror or e})") from None
@@ -164,14 +277,16 @@ class RunFolder:
         for step in self.checkpoints.steps():
             self.checkpoints.path(step).unlink(missing_ok=True)
 
-    def save_checkpoint(self, step: int, state: Any, extra: dict) -> Path:
-        return self.checkpoints.save(step, state, extra)
+    def save_checkpoint(self, step: int, state: Any, extra: dict,
+                        side_arrays: dict | None = None) -> Path:
+        return self.checkpoints.save(step, state, extra, side_arrays)
 
     def append(self, path: Path, recs: list[dict]) -> None:
-        """Append records and flush them to disk (a kill loses at most a partial line)."""
+        """Append records as strict JSON lines and flush them to disk (a kill loses at
+        most a partial line)."""
         with open(path, "a") as f:
             for r in recs:
-                f.write(json.dumps(r) + "\n")
+                f.write(strict_json.dumps(r) + "\n")
             f.flush()
             os.fsync(f.fileno())
 

@@ -3,24 +3,35 @@
 ``train`` runs ``len(grid) x seeds`` agents side by side (rows ``[grid, seed]`` flattened,
 see ``mimoq_jax.records``) from a run folder's newest checkpoint to ``opts.steps``.
 Chunks are sized by measured time (``mimoq_jax.chunks``) and cut at every multiple of
-``eval_every`` / ``checkpoint_every`` and at the last step, so an evaluation lands exactly
-there whatever the intervals. A stop request (Ctrl-C, SIGTERM) is answered within a poll
-interval: the last completed state is checkpointed and ``Interrupted`` raised.
+``eval_every`` / ``record_every`` / ``checkpoint_every`` and at the last step, so an
+evaluation or record lands exactly there whatever the intervals.
+
+What is written does not depend on how the steps were cut into chunks: each chunk's
+per-step metrics are added to two step windows (``mimoq_jax.windows``), one per record
+file, and divergence is judged at those windows' ends. The windows are saved in every
+checkpoint, so a resumed run writes the records an uninterrupted one would. Only the
+wall-time and rate fields (and the time-based status lines) depend on timing.
+
+A stop request (Ctrl-C, SIGTERM) is answered within a poll interval: the last completed
+state is checkpointed and ``Interrupted`` raised.
 
 The loop prints nothing; it tells a ``Reporter`` (the program formats the lines).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import threading
 import time
-from typing import Any
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
 
-from mimoq_jax import chunks, records
+from mimoq_jax import chunks, records, windows
 from mimoq_jax import seeds as seeds_lib
+from mimoq_jax.config import method_summary
 from mimoq_jax.data import normalized_score
 from mimoq_jax.data.replay import to_device
 from mimoq_jax.evaluation import Evaluator
@@ -34,10 +45,12 @@ class LoopOptions:
     """Settings of the loop that are not the agent's (``Config``'s).
 
     ``chunk_steps``: a fixed chunk size (0: chosen by time from ``chunks.CHUNK_SIZES``
-    so that a chunk takes about ``chunk_seconds``). A training record and status line
-    comes every ``log_every`` steps, or (``log_every = 0``) after the first timed chunk
-    and then every ``status_seconds``; also at each evaluation and the last step.
-    ``checkpoint_every = 0``: only at the end and on a stop.
+    so that a chunk takes about ``chunk_seconds``). A training record per agent comes
+    every ``record_every`` steps (0: ``default_record_every``) and at the last step. A
+    status line comes every ``log_every`` steps, or (``log_every = 0``) after the first
+    timed chunk and then every ``status_seconds``; also at the last step.
+    ``checkpoint_every = 0``: only at the end and on a stop. A start-up phase (building
+    the agents, compiling a chunk) that lasts over ``notice_seconds`` is announced.
     """
 
     seeds: int = 1
@@ -54,23 +67,39 @@ class LoopOptions:
     resume: bool = True
     q_divergence: float | None = None
     diag_batch: int = 256
+    record_every: int = 0
+    notice_seconds: float = 5.0
+
+
+def default_record_every(eval_every: int, steps: int) -> int:
+    """Ten training records per evaluation interval (per run, when shorter): a fixed step
+    window, so the records of one command are the same on every machine."""
+    return max(1, min(eval_every, steps) // 10)
+
+
+def record_interval(opts: LoopOptions) -> int:
+    """The training-record window, in steps, that ``opts`` stands for."""
+    return opts.record_every or default_record_every(opts.eval_every, opts.steps)
 
 
 @dataclasses.dataclass(frozen=True)
 class Status:
-    """What one status line says (live rows' means)."""
+    """What one status line says (live rows' means over the last chunk).
+    ``updates_per_s`` and ``eta_seconds`` are None until a chunk has been timed."""
 
     step: int
     steps: int
-    updates_per_s: float
+    updates_per_s: float | None
     rows: int
-    critic_loss: float
-    q_mean: float
-    q_spread: float
-    q_pi_spread: float
-    alpha: float
+    # None where the agent does not compute it (BC has no critic; only SAC-based agents
+    # have a temperature alpha; the spreads need a diagnostic of several Q-heads).
+    critic_loss: float | None
+    q_mean: float | None
+    q_spread: float | None
+    q_pi_spread: float | None
+    alpha: float | None
     score: tuple[float, float, int]
-    eta_seconds: float
+    eta_seconds: float | None
     diverged: int
 
 
@@ -81,7 +110,7 @@ class Reporter:
         """A one-off line (start, compile, resume, warnings)."""
 
     def status(self, status: Status) -> None:
-        """A status line (also written to ``train.jsonl``)."""
+        """A status line (terminal only; ``train.jsonl`` has records by steps)."""
 
     def records(self, kind: str, recs: list[dict]) -> None:
         """Records just written: ``kind`` is ``"eval"`` or ``"train"`` (see ``records``)."""
@@ -104,7 +133,22 @@ def provenance(config: Any, dataset: Any, opts: LoopOptions, flags: dict | None)
             "data_description": dataset.description, "steps": opts.steps,
             "ref_scores": list(dataset.ref_scores),
             "royston_coefficient": royston_coefficient(config.num_members),
+            "method": method_summary(config),
             "versions": package_versions(), "git_commit": git_commit(), "flags": flags or {}}
+
+
+@contextlib.contextmanager
+def notice_if_slow(say: Callable[[str], None], text: str, after_seconds: float
+                   ) -> Iterator[None]:
+    """``say(text)`` from a timer thread if the block is still running after
+    ``after_seconds``: a long start-up gets a line, a quick one stays quiet."""
+    timer = threading.Timer(after_seconds, say, (text,))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
 
 
 class _Agents:
@@ -127,7 +171,8 @@ class _Agents:
         self.act = seeds_lib.vmapped_act(agent)
 
     def chunk(self, state: Any, size: int, n_active: int):
-        """``n_active`` updates of every row in the executable of ``size`` steps."""
+        """``n_active`` updates of every row in the executable of ``size`` steps; the
+        per-step metrics ``(rows, size, ...)`` (steps past ``n_active`` did not run)."""
         n = np.int32(n_active)
         data = ([(d, n) for d in self.data] if self.runner.strategy == "per_seed"
                 else (self.data, n))
@@ -147,12 +192,18 @@ def train(agent: Any, dataset: Any, grid: list[dict], opts: LoopOptions, folder:
     reporter = reporter or Reporter()
     cfg = agent.config
     folder.open(run_identity(cfg, grid, opts, dataset), provenance(cfg, dataset, opts, flags))
-    keys = jax.numpy.tile(seeds_lib.seed_keys(opts.seed, opts.seeds), (len(grid), 1))
-    hparams = {name: np.repeat([g[name] for g in grid], opts.seeds).astype(np.float32)
-               for name in grid[0]}
-    state = seeds_lib.init_seeds(agent, keys, **hparams)
-    loop = _Loop(agent, dataset, grid, opts, folder, reporter, stop, state, keys)
-    return loop.run()
+    try:
+        rows = len(grid) * opts.seeds
+        with notice_if_slow(reporter.message, f"building {rows} agent(s) ...",
+                            opts.notice_seconds):
+            keys = jax.numpy.tile(seeds_lib.seed_keys(opts.seed, opts.seeds), (len(grid), 1))
+            hparams = {name: np.repeat([g[name] for g in grid], opts.seeds).astype(np.float32)
+                       for name in grid[0]}
+            state = seeds_lib.init_seeds(agent, keys, **hparams)
+            loop = _Loop(agent, dataset, grid, opts, folder, reporter, stop, state, keys)
+        return loop.run()
+    finally:
+        folder.close()
 
 
 class _Loop:
@@ -164,8 +215,15 @@ class _Loop:
         self.rows = len(grid) * opts.seeds
         self.step, self.div = 0, records.Divergence.none(self.rows)
         self.scores = np.full(self.rows, np.nan)
+        self.record_every = record_interval(opts)
+        # Cut points of the chunks: every record, evaluation, checkpoint and status step.
+        self.intervals = (opts.eval_every, self.record_every, opts.checkpoint_every,
+                          opts.log_every)
+        # Metrics since the previous evaluation / training record.
+        self.windows = {"eval": windows.Window(), "train": windows.Window()}
         self.checkpointed = 0  # a fresh state needs no checkpoint
         self.started, self.last_status = time.perf_counter(), None
+        self._diag: tuple[int, dict] | None = None
         self._resume(state)
         self.agents = _Agents(agent, self.state, dataset.data)
         self.state = self.agents.state
@@ -182,23 +240,34 @@ class _Loop:
         opts = self.opts
         evaluator = (Evaluator(self.dataset.eval_env, self.rows, opts.eval_episodes,
                                opts.max_episode_steps) if opts.eval_episodes > 0 else None)
-        sizer = _ChunkSizer(opts, self.reporter, self.rows)
+        sizer = _ChunkSizer(opts, self.reporter, self.rows, chunks.size_cap(self.intervals))
+        if self.stop is not None:
+            self.stop.armed = True  # a signal now asks for a checkpoint, not an exit
         try:
             while self.step < opts.steps and not self.div.diverged.all():
                 n = chunks.next_chunk_length(self.step, opts.steps, sizer.size,
-                                             (opts.eval_every, opts.checkpoint_every,
-                                              opts.log_every))
-                train, rate = self._train_chunk(sizer, n)
-                newly = self._check_divergence(train)
-                evaluated = self._evaluate(evaluator, train)
-                if evaluated or newly.any() or self._status_due(sizer):
-                    self._record(train, rate, sizer.seconds_per_step)
+                                             self.intervals)
+                per_step = self._train_chunk(sizer, n)
+                self.windows = {k: windows.add(w, per_step, n) for k, w in self.windows.items()}
+                eval_due, record_due = self._due(opts.eval_every), self._due(self.record_every)
+                if eval_due or record_due:
+                    self._check_divergence()
+                if eval_due:
+                    self._evaluate(evaluator)
+                if record_due:
+                    self._record(sizer.rate)
+                if self._status_due(sizer):
+                    self._status(windows.means(windows.add(windows.Window(), per_step, n)),
+                                 sizer)
                 if self._checkpoint_due():
                     self._checkpoint()
         except chunks.StopRequested:
             self._checkpoint()
-            raise chunks.Interrupted(self.step, self.stop.reason) from None
+            raise chunks.Interrupted(self.step, self.stop.reason,
+                                     self.checkpointed or None) from None
         finally:
+            if self.stop is not None:
+                self.stop.armed = False
             if evaluator is not None:
                 evaluator.close()
         if self.div.diverged.all():
@@ -210,6 +279,10 @@ class _Loop:
         return summary
 
     # ------------------------------------------------------------------ its parts
+    def _due(self, interval: int) -> bool:
+        """At a multiple of ``interval`` or the last step: a window ends here."""
+        return self.step % interval == 0 or self.step == self.opts.steps
+
     def _status_due(self, sizer: "_ChunkSizer") -> bool:
         opts = self.opts
         if self.step == opts.steps:
@@ -236,39 +309,67 @@ class _Loop:
             self.state, self.step = restored, int(extra["step"])
             self.div = records.Divergence(np.asarray(extra["diverged"], bool),
                                           np.asarray(extra["diverged_step"]))
+            # null (a seed not scored yet, or diverged) reads back as NaN
             self.scores = np.asarray(extra["last_score"], float)
             self.checkpointed = self.step
             self.reporter.message(f"resuming {self.folder.path} from step {self.step}")
+            saved = {k: windows.from_arrays(extra.get("arrays", {}), k) for k in self.windows}
+            if any(w is None for w in saved.values()):
+                self.reporter.message(
+                    f"warning: the checkpoint holds no metric windows (an older version "
+                    f"wrote it); the first records after step {self.step} average only the "
+                    "steps from there")
+            self.windows = {k: w or windows.Window() for k, w in saved.items()}
 
-    def _train_chunk(self, sizer: "_ChunkSizer", n: int) -> tuple[dict, float]:
+    def _train_chunk(self, sizer: "_ChunkSizer", n: int) -> dict:
         if self.stop:
             raise chunks.StopRequested
         size, state = sizer.size, self.state
         t0 = time.perf_counter()
-        new_state, train = chunks.run_in_background(
-            lambda: self.agents.chunk(state, size, n), self.stop)
+        notice = (f"compiling a {size}-step chunk for {self.rows} agent(s) ..."
+                  if size not in sizer.compiled else None)
+        with (notice_if_slow(self.reporter.message, notice, self.opts.notice_seconds)
+              if notice else contextlib.nullcontext()):
+            new_state, per_step = chunks.run_in_background(
+                lambda: self.agents.chunk(state, size, n), self.stop)
         self.state, self.step = new_state, self.step + n
         sizer.measured(size, n, time.perf_counter() - t0, self.opts.steps - self.step)
-        return train, sizer.rate
+        return per_step
 
-    def _check_divergence(self, train: dict) -> np.ndarray:
+    def _check_divergence(self) -> None:
+        """Judge divergence over the longer of the two windows (both end here; it holds
+        every step since the last judgement), so the step a row is marked at is a window
+        end, the same for any chunking."""
+        window = max(self.windows.values(), key=lambda w: w.steps)
+        train = windows.means(window)
         self.div, newly = records.update_divergence(self.div, train, self.threshold,
                                                     self.step)
         for row in np.flatnonzero(newly):
             self.reporter.message(
                 f"warning: row {row} ({records.run_name(self.grid[row // self.opts.seeds])}, "
-                f"seed {row % self.opts.seeds}) diverged at step {self.step} "
-                f"(|Q| max {train['q_abs_max'][row]:.3g})")
-        return newly
+                f"seed {row % self.opts.seeds}) diverged by step {self.step}"
+                + (f" (|Q| max {train['q_abs_max'][row]:.3g})" if "q_abs_max" in train
+                   else ""))
 
     def _diagnostics(self) -> dict:
-        diag = jax.device_get(self.agents.diagnostics(self.state, self.diag_batch, self.keys))
-        return {k: np.asarray(v) for k, v in diag.items()}
+        """The diagnostics of the current state (computed once per step)."""
+        if self._diag is None or self._diag[0] != self.step:
+            diag = jax.device_get(self.agents.diagnostics(self.state, self.diag_batch,
+                                                          self.keys))
+            self._diag = (self.step, {k: np.asarray(v) for k, v in diag.items()})
+        return self._diag[1]
 
-    def _evaluate(self, evaluator, train: dict) -> bool:
+    def _take_window(self, name: str) -> dict:
+        """The means of the window that ends here; a new one starts."""
+        means = windows.means(self.windows[name])
+        self.windows[name] = windows.Window()
+        return means
+
+    def _evaluate(self, evaluator) -> None:
         opts = self.opts
-        if evaluator is None or not (self.step % opts.eval_every == 0 or self.step == opts.steps):
-            return False
+        train = self._take_window("eval")
+        if evaluator is None:
+            return
         live = ~self.div.diverged
         act = self.agents.act
         result = evaluator.run(lambda obs: np.asarray(act(self.state.actor_params, obs)),
@@ -283,35 +384,43 @@ class _Loop:
             self.div.step, train, self._diagnostics())
         self.folder.append(self.folder.eval_path, recs)
         self.reporter.records("eval", recs)
-        return True
 
-    def _record(self, train: dict, rate: float, seconds_per_step: float) -> None:
-        """A training record per row and a status line."""
-        opts, live = self.opts, ~self.div.diverged
-        self.last_status = time.perf_counter()
-        wall = self.last_status - self.started
-        diag = self._diagnostics()
-        recs = records.train_records(self.step, wall, rate, self.grid, opts.seeds,
-                                     self.div.diverged, train, diag)
+    def _record(self, rate: float | None) -> None:
+        """A training record per row: the window's means and the diagnostics now."""
+        train = self._take_window("train")
+        wall = time.perf_counter() - self.started
+        recs = records.train_records(self.step, wall, rate, self.grid, self.opts.seeds,
+                                     self.div.diverged, train, self._diagnostics())
         self.folder.append(self.folder.train_path, recs)
         self.reporter.records("train", recs)
-        pick = lambda v: records.live_mean(np.asarray(v, float).reshape(self.rows, -1)
-                                           .mean(axis=1), live)
+
+    def _status(self, chunk: dict, sizer: "_ChunkSizer") -> None:
+        """A status line: the last chunk's means over the live rows."""
+        opts, live = self.opts, ~self.div.diverged
+        self.last_status = time.perf_counter()
+        diag = self._diagnostics()
+        pick = lambda v: None if v is None else records.live_mean(
+            np.asarray(v, float).reshape(self.rows, -1).mean(axis=1), live)
+        measured = sizer.rate is not None
         self.reporter.status(Status(
-            step=self.step, steps=opts.steps, updates_per_s=rate, rows=self.rows,
-            critic_loss=pick(train["critic_loss"]), q_mean=pick(train["q_mean"]),
-            q_spread=pick(diag.get("q_data_spread", np.nan * np.ones(self.rows))),
-            q_pi_spread=pick(diag.get("q_pi_spread", np.nan * np.ones(self.rows))),
-            alpha=pick(train["alpha"]), score=finite_mean_std(self.scores),
-            eta_seconds=(opts.steps - self.step) * seconds_per_step,
+            step=self.step, steps=opts.steps, updates_per_s=sizer.rate, rows=self.rows,
+            critic_loss=pick(chunk.get("critic_loss")), q_mean=pick(chunk.get("q_mean")),
+            q_spread=pick(diag.get("q_data_spread")),
+            q_pi_spread=pick(diag.get("q_pi_spread")),
+            alpha=pick(chunk.get("alpha")), score=finite_mean_std(self.scores),
+            eta_seconds=(opts.steps - self.step) * sizer.seconds_per_step if measured else None,
             diverged=int(self.div.diverged.sum())))
 
     def _checkpoint(self) -> None:
         if self.step == self.checkpointed:
             return
+        side = {}
+        for name, window in self.windows.items():
+            side.update(windows.to_arrays(window, name))
         self.folder.save_checkpoint(self.step, self.state, {
             "step": self.step, "diverged": self.div.diverged.tolist(),
-            "diverged_step": self.div.step.tolist(), "last_score": self.scores.tolist()})
+            "diverged_step": self.div.step.tolist(), "last_score": self.scores.tolist()},
+            side)
         self.checkpointed = self.step
 
 
@@ -321,8 +430,10 @@ class _ChunkSizer:
     ``chunk_seconds`` (a signal waits for at most a chunk), or a larger one if it is so
     short that dispatch dominates and enough steps remain to repay one more compilation."""
 
-    def __init__(self, opts: LoopOptions, reporter: Reporter, rows: int):
-        self.size = opts.chunk_steps or chunks.PROBE_STEPS
+    def __init__(self, opts: LoopOptions, reporter: Reporter, rows: int, cap: int):
+        # No chunk is longer than ``cap``: the loop cuts them at shorter intervals.
+        self.sizes = tuple(s for s in chunks.CHUNK_SIZES if s <= cap)
+        self.size = opts.chunk_steps or min(chunks.PROBE_STEPS, cap)
         self.target, self.reporter, self.rows = opts.chunk_seconds, reporter, rows
         self.compiled: set[int] = set()
         self.settled = opts.chunk_steps > 0
@@ -330,9 +441,9 @@ class _ChunkSizer:
         self.seconds_per_step = float("nan")
 
     @property
-    def rate(self) -> float:
-        """Updates per second of the last timed chunk (NaN before one)."""
-        return 1.0 / self.seconds_per_step
+    def rate(self) -> float | None:
+        """Updates per second of the last timed chunk (None before one)."""
+        return None if np.isnan(self.seconds_per_step) else 1.0 / self.seconds_per_step
 
     def measured(self, size: int, n: int, seconds: float, remaining: int) -> None:
         self.just_compiled = size not in self.compiled
@@ -347,7 +458,7 @@ class _ChunkSizer:
         if self.settled or n < size // 2:
             return
         self.settled = True
-        best = chunks.choose_chunk_size(self.seconds_per_step, self.target)
+        best = chunks.choose_chunk_size(self.seconds_per_step, self.target, self.sizes)
         chunk_seconds = size * self.seconds_per_step
         if chunk_seconds > 2 * self.target or (
                 chunk_seconds < self.target / 8 and remaining >= 8 * best):

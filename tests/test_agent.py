@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from mimoq_jax import losses
-from mimoq_jax.agent import ACTOR_METRICS, MIMOQ, TrainState, reduce_metrics
-from mimoq_jax.config import PRESETS, Config, preset_for
+from mimoq_jax.agent import MIMOQ, MIMOQ_ACTOR_METRICS, TrainState, reduce_metrics
+from mimoq_jax.config import DATASET_KINDS, Config, preset_for, preset_names
 from mimoq_jax.data.replay import sample_batch
 from mimoq_jax.networks import sample_action, split_members, tile_members
 
@@ -102,8 +102,9 @@ def test_config_validate_accepts_edges_and_presets():
     Config().validate()
     dataclasses.replace(CFG, gamma=1.0, beta=0.0, num_members=1).validate()
     dataclasses.replace(CFG, batching="split", batch_size=12, num_members=4).validate()
-    for name in PRESETS["mimoq"]:
-        dataclasses.replace(Config(), **preset_for("mimoq", name)).validate()
+    for preset in preset_names("mimoq"):
+        for kind in DATASET_KINDS:
+            dataclasses.replace(Config(), **preset_for("mimoq", kind, preset=preset)).validate()
     with pytest.raises(ValueError):
         preset_for("mimoq", "no-such-dataset")
 
@@ -128,7 +129,7 @@ def test_update_jits_and_metrics_finite(trajectory):
     states, metrics = trajectory
     for i, info in enumerate(metrics):
         for name in ("critic_loss", "q_mean", "q_abs_max", "target_mean", "alpha",
-                     "policy_updated", *ACTOR_METRICS):
+                     "policy_updated", *MIMOQ_ACTOR_METRICS):
             assert name in info, name
             chex.assert_shape(info[name], ())
         chex.assert_tree_all_finite(info)
@@ -149,7 +150,7 @@ def test_lazy_policy_improvement(trajectory):
     assert np.asarray(s2.log_alpha).tobytes() == np.asarray(s1.log_alpha).tobytes()
     assert _leaves_equal(s2.actor_opt_state, s1.actor_opt_state)
     assert _leaves_equal(s2.alpha_opt_state, s1.alpha_opt_state)
-    for name in ACTOR_METRICS:
+    for name in MIMOQ_ACTOR_METRICS:
         assert float(m1[name]) == 0.0
     # ... while the critic still moves.
     assert not _leaves_equal(s2.critic_params, s1.critic_params)

@@ -17,8 +17,8 @@ import pytest
 
 from mimoq_jax import seeds
 from mimoq_jax.agent import MIMOQ
-from mimoq_jax.algorithms import (AGENTS, ALGORITHMS, BASE_SWEEPABLE, CQL, EDAC, PBRL,
-                                  MIMOQAgent, make_agent, sweepable)
+from mimoq_jax.algorithms import (AGENTS, ALGORITHMS, BASE_SWEEPABLE, BC, CQL, EDAC, IQL, PBRL,
+                                  TD3BC, MIMOQAgent, make_agent, sweepable)
 from mimoq_jax.algorithms import cql as cql_lib
 from mimoq_jax.algorithms import edac as edac_lib
 from mimoq_jax.algorithms import pbrl as pbrl_lib
@@ -27,12 +27,23 @@ from mimoq_jax.networks import tile_members
 
 OBS, ACT, B, K = 5, 2, 8, 3
 SMALL = dict(hidden_dims=(16,), actor_hidden_dims=(16,), batch_size=B, num_members=K)
+# The MIMO-Q family (MIMOQ subclasses), each with a scalar to sweep.
+SWEEP = {"mimoq": "beta", "sac_n": "beta", "edac": "eta", "cql": "cql_alpha",
+         "pbrl": "pbrl_beta_in"}
 
 
 def small_config(algo: str, **overrides) -> Config:
     """The algorithm's published settings on 'medium', shrunk to test size."""
     cfg = dataclasses.replace(Config(algo=algo), **preset_for(algo, "medium"))
     return dataclasses.replace(cfg, **{**SMALL, **overrides})
+
+
+def make_episodes(seed: int = 0, n: int = 64) -> dict[str, np.ndarray]:
+    """A host transition dict with episode ends (``timeouts``), for the data transforms."""
+    rng = np.random.default_rng(seed)
+    return {"observations": rng.normal(size=(n, OBS)), "actions": rng.uniform(-1, 1, (n, ACT)),
+            "rewards": rng.normal(size=n), "next_observations": rng.normal(size=(n, OBS)),
+            "terminals": np.zeros(n), "timeouts": (np.arange(n) % 8 == 7).astype(float)}
 
 
 def make_batch(seed: int = 0, n: int = B) -> dict[str, jax.Array]:
@@ -47,13 +58,17 @@ def make_batch(seed: int = 0, n: int = B) -> dict[str, jax.Array]:
 
 # ------------------------------------------------------------------ registry, config
 def test_registry_covers_every_algo():
-    assert set(AGENTS) == set(ALGORITHMS) == {"mimoq", "sac_n", "edac", "cql", "pbrl"}
+    assert set(AGENTS) == set(ALGORITHMS) == {"mimoq", "sac_n", "edac", "cql", "pbrl", "bc",
+                                              "td3_bc", "iql"}
     expected = {"mimoq": MIMOQAgent, "sac_n": MIMOQAgent, "edac": EDAC, "cql": CQL,
-                "pbrl": PBRL}
+                "pbrl": PBRL, "bc": BC, "td3_bc": TD3BC, "iql": IQL}
     for algo in ALGORITHMS:
-        agent = make_agent(small_config(algo), OBS, ACT)
-        assert type(agent) is expected[algo] and isinstance(agent, MIMOQ)
-        assert set(BASE_SWEEPABLE) <= set(sweepable(algo))
+        agent = make_agent(small_config(algo), OBS, ACT, make_episodes())
+        assert type(agent) is expected[algo]
+        # the MIMO-Q family subclasses MIMOQ; BC, TD3-BC and IQL are standalone
+        assert isinstance(agent, MIMOQ) == (algo in SWEEP)
+        if algo in SWEEP:
+            assert set(BASE_SWEEPABLE) <= set(sweepable(algo))
     assert "eta" in sweepable("edac") and "cql_alpha" in sweepable("cql")
     assert "pbrl_beta_in" in sweepable("pbrl") and "eta" not in sweepable("cql")
     with pytest.raises(ValueError, match="unknown algo"):
@@ -253,11 +268,10 @@ def test_pbrl_prior_stays_fixed_and_shifts_q():
 
 
 # ------------------------------------------------------------------ under the seed machinery
-SWEEP = {"mimoq": "beta", "sac_n": "beta", "edac": "eta", "cql": "cql_alpha",
-         "pbrl": "pbrl_beta_in"}
+# (BC, TD3-BC and IQL: tests/test_baselines.py)
 
 
-@pytest.mark.parametrize("algo", ALGORITHMS)
+@pytest.mark.parametrize("algo", SWEEP)
 def test_update_runs_for_two_seeds_that_differ(algo):
     cfg = small_config(algo, num_members=2 if algo == "cql" else K, cql_num_actions=2,
                        pbrl_num_ood_actions=2)

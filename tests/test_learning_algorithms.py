@@ -8,7 +8,14 @@ default 100k), each algorithm -- its published settings for hopper-random, shrun
 gradient steps (default 10k) -- must end at least 2 normalised points above the normalised
 return of the data's own episodes (deterministic policy, 5 episodes). A bar this low only
 says "it learns from the data": random data is the hardest D4RL kind for every method (CQL
-10.8, EDAC 25.3, PBRL 31.6 normalised after 1-3M steps in their papers).
+10.8, EDAC 25.3, PBRL 31.6, TD3+BC 8.5, IQL ~7.9 normalised after 1-3M steps in their
+papers). TD3-BC and IQL run with their transforms (state normalisation, reward scaling)
+read from that data, IQL's actor-lr cosine over the check's own steps.
+
+BC cannot beat the data it imitates, so its check is on the demo dataset shipped in the
+package (a medium-replay sample of a SAC run: its episodes score 4.1 normalised, the
+policy that recorded it 13.9): BC must reach at least the data's own episode score, which
+a policy no better than uniformly random actions (about 1) does not.
 In process, so the check does not depend on the training program's flags.
 """
 
@@ -25,9 +32,11 @@ import numpy as np
 import pytest
 
 from mimoq_jax.algorithms import make_agent
-from mimoq_jax.config import Config, preset_for
-from mimoq_jax.data import dataset_returns, normalized_score
+from mimoq_jax.config import LR_DECAY_ALGOS, Config, preset_for
+from mimoq_jax.data import dataset_returns, load_d4rl, normalized_score
+from mimoq_jax.data.demo import demo_path
 from mimoq_jax.data.random_data import random_action_dataset
+from mimoq_jax.data.replay import to_device
 from mimoq_jax.evaluation import evaluate
 
 STEPS = int(os.environ.get("MIMOQ_ALGO_STEPS", 10_000))
@@ -40,20 +49,54 @@ BAR = 2.0
 def hopper_random():
     data = random_action_dataset("Hopper-v5", DATA_SIZE, seed=0)
     score = float(np.mean(normalized_score("hopper", dataset_returns(data))))
-    device = {k: jax.numpy.asarray(data[k], jax.numpy.float32)
-              for k in ("observations", "actions", "rewards", "next_observations", "terminals")}
-    return device, score
+    return data, score
+
+
+def shrunk_config(algo: str, kind: str) -> Config:
+    """``algo``'s published settings on hopper-``kind``, with 2 x 64 nets."""
+    cfg = dataclasses.replace(Config(algo=algo), **{**preset_for(algo, kind, "hopper"),
+                                                    "hidden_dims": (64, 64),
+                                                    "actor_hidden_dims": (64, 64)})
+    if algo == "edac":
+        cfg = dataclasses.replace(cfg, num_members=10)  # 50 in the paper: too slow here
+    if algo in LR_DECAY_ALGOS:
+        cfg = dataclasses.replace(cfg, lr_decay_steps=STEPS)  # as the program sets it
+    return cfg
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["sac_n", "edac", "cql", "pbrl"])
+@pytest.mark.parametrize("algo", ["sac_n", "edac", "cql", "pbrl", "td3_bc", "iql"])
 def test_algorithm_learns_beyond_random_hopper_data(algo, hopper_random):
-    data, data_score = hopper_random
-    cfg = dataclasses.replace(Config(algo=algo), **preset_for(algo, "random", "hopper"),
-                              hidden_dims=(64, 64), actor_hidden_dims=(64, 64))
-    if algo == "edac":
-        cfg = dataclasses.replace(cfg, num_members=10)  # 50 in the paper: too slow here
-    agent = make_agent(cfg, data["observations"].shape[1], data["actions"].shape[1])
+    host, data_score = hopper_random
+    score, report = train_and_score(shrunk_config(algo, "random"), host)
+    report.update(data_score=round(data_score, 2), data_transitions=DATA_SIZE)
+    write_report(report)
+    assert score >= data_score + BAR, report
+
+
+@pytest.mark.slow
+def test_bc_reaches_the_score_of_the_data_it_imitates():
+    host = load_d4rl(demo_path())
+    data_score = float(np.mean(normalized_score("hopper", dataset_returns(host))))
+    score, report = train_and_score(shrunk_config("bc", "medium-replay"), host)
+    report.update(data_score=round(data_score, 2), data="demo")
+    write_report(report)
+    assert score >= data_score, report
+
+
+def write_report(report: dict) -> None:
+    print(json.dumps(report))
+    out = os.environ.get("MIMOQ_ALGO_REPORT")
+    if out:
+        with Path(out).open("a") as f:
+            f.write(json.dumps(report) + "\n")
+
+
+def train_and_score(cfg: Config, host: dict) -> tuple[float, dict]:
+    """``STEPS`` updates of one seed on the transition dict ``host``, then the deterministic
+    policy's normalised score over 5 Hopper-v5 episodes, and a report."""
+    data = to_device(host)
+    agent = make_agent(cfg, data["observations"].shape[1], data["actions"].shape[1], host)
     state = agent.init(jax.random.PRNGKey(0))
     chunk = min(CHUNK, STEPS)
     run = jax.jit(lambda s: agent.update_n(s, data, chunk))
@@ -66,14 +109,10 @@ def test_algorithm_learns_beyond_random_hopper_data(algo, hopper_random):
     result = evaluate(lambda obs: np.asarray(act(state.actor_params, obs[0]))[None],
                       "Hopper-v5", num_seeds=1, num_episodes=5, seed=1)
     score = float(normalized_score("hopper", np.mean(result.returns)))
-    report = {"algo": algo, "steps": STEPS, "data_transitions": DATA_SIZE,
-              "data_score": round(data_score, 2), "score": round(score, 2),
+    report = {"algo": cfg.algo, "steps": STEPS, "score": round(score, 2),
               "train_seconds": round(train_s, 1), "ms_per_update": round(1e3 * train_s / STEPS, 2),
-              "num_members": cfg.num_members, "final_critic_loss": float(info["critic_loss"]),
-              "final_q_mean": float(info["q_mean"])}
-    print(json.dumps(report))
-    out = os.environ.get("MIMOQ_ALGO_REPORT")
-    if out:
-        with Path(out).open("a") as f:
-            f.write(json.dumps(report) + "\n")
-    assert score >= data_score + BAR, report
+              "num_members": cfg.num_members,
+              # the last chunk's metrics the agent has (BC: no critic)
+              **{f"final_{k}": float(info[k]) for k in ("critic_loss", "q_mean", "actor_loss")
+                 if k in info}}
+    return score, report

@@ -150,12 +150,14 @@ def test_training_series_from_train_records(runs) -> None:
     np.testing.assert_allclose(values[:, 0], [1 / s for s in (500, *STEPS)])
 
 
-@pytest.mark.parametrize("make", ["missing", "empty_dir", "out_is_file"])
+@pytest.mark.parametrize("make", ["missing", "empty_dir", "out_is_file", "run_is_file"])
 def test_bad_input_is_one_line_error(runs, tmp_path: Path, make: str, capsys) -> None:
     folder = tmp_path / "no_run"
     args = [str(folder)]
     if make == "empty_dir":
         folder.mkdir()
+    if make == "run_is_file":  # e.g. metrics.jsonl named instead of its folder
+        folder.write_text("{}\n")
     if make == "out_is_file":
         (tmp_path / "a_file").write_text("x")
         args = [str(runs[0]), f"--out={tmp_path / 'a_file'}"]
@@ -165,6 +167,8 @@ def test_bad_input_is_one_line_error(runs, tmp_path: Path, make: str, capsys) ->
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:"), lines
     assert ("a_file" if make == "out_is_file" else "no_run") in lines[0]
+    if make == "run_is_file":
+        assert "is a file, not a run folder" in lines[0]
 
 
 def _run_in_process(args: list[str]) -> None:
@@ -186,7 +190,8 @@ def test_load_runs_nan_and_cut_line(runs) -> None:
     a, _, sa, _ = runs
     with open(a / "metrics.jsonl", "a") as f:
         f.write('{"step": 4000, "run": "be')  # a line cut short by a kill
-    loaded = results.load_runs([str(a)])
+    with pytest.warns(results.records.SkippedRecord, match=r"metrics\.jsonl:\d+: skipped"):
+        loaded = results.load_runs([str(a)])  # skipped, but said (file and line)
     assert [r.run for r in loaded] == ["beta=0", "beta=0.1"]
     r = loaded[1]
     assert r.scores.shape == (3, 2) and np.isnan(r.scores[1:, 0]).all()

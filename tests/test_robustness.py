@@ -39,11 +39,13 @@ def _popen(args):
                             text=True)
 
 
-def _records(out: Path) -> list[dict]:
-    """Evaluation records less ``train/*``: those average the chunk that ended at the
-    evaluation, and chunks are cut by time (the state, returns and diagnostics are not)."""
-    recs = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    return [{k: v for k, v in r.items() if not k.startswith("train/")} for r in recs]
+def _records(out: Path) -> dict[str, list[dict]]:
+    """Evaluation and training records less the fields that measure time: chunks are
+    cut by time, the records by steps."""
+    return {name: [{k: v for k, v in json.loads(line).items()
+                    if k not in ("wall_time", "updates_per_s")}
+                   for line in (out / name).read_text().splitlines()]
+            for name in ("metrics.jsonl", "train.jsonl")}
 
 
 def _leaves(out: Path, step: int) -> list[np.ndarray]:
@@ -92,7 +94,7 @@ def test_sigterm_then_ctrl_c_checkpoint_and_exit_within_seconds(hopper_file, tmp
     _, err = proc.communicate(timeout=60)
     assert time.perf_counter() - t0 < 15, err
     assert proc.returncode == 130, err
-    assert "last checkpoint written" in err and "Traceback" not in err
+    assert "newest checkpoint at step" in err and "Traceback" not in err
     steps = CheckpointManager(out / "checkpoints").steps()
     assert len(steps) == 1 and steps[0] > 0
     template = _leaves(out, steps[0])

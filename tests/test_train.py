@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import types
@@ -18,32 +19,58 @@ import h5py
 import pytest
 import numpy as np
 
+from mimoq_jax import strict_json
 from mimoq_jax.config import Config
 from mimoq_jax.data.random_data import random_action_dataset
-from mimoq_jax.run import default_folder
+from mimoq_jax.run import RunFolder, default_folder
 from tests.conftest import REPO, TINY, run_train
 
 DRIVER = r"""
-import contextlib, io, json, sys
-from absl import flags
-from experiments import cli, config_flags, train
-out = []
+import contextlib, importlib, io, json, sys
+from absl import app, flags, logging
+from experiments import cli
+baseline = set(flags.FLAGS)  # absl's own flags (--verbosity, ...)
+out, loaded = [], []
+
+
+def load(program):
+    # One program's flags at a time (each has its own --seed, --hidden, ...): the previous
+    # program's flags are deleted, so the programs must come one after another.
+    if loaded and loaded[-1][0] == program:
+        return loaded[-1][1]
+    assert program not in [p for p, _ in loaded], f"{program} again: group the cases"
+    for name in set(flags.FLAGS) - baseline:
+        delattr(flags.FLAGS, name)
+    module = importlib.import_module(f"experiments.{program}")
+    if hasattr(module, "define_flags"):  # collect, plot: defined when run as programs
+        module.define_flags()
+    loaded.append((program, module))
+    return module
+
+
 for argv in json.loads(sys.argv[1]):
-    probe = argv[:1] == ["PROBE"]  # parse only
-    argv = argv[1:] if probe else argv
+    probe = argv[:1] == ["PROBE"]  # train, parse only
+    program = argv[0] if argv[:1] in (["benchmark"], ["collect"]) else "train"
+    argv = argv[1:] if probe or program != "train" else argv
+    module = load(program)
     flags.FLAGS.unparse_flags()
     err, code = io.StringIO(), None
+    if program == "train":
+        from experiments import config_flags
+        argv = config_flags.accept_no_underscore(
+            argv, config_flags.bool_flag_names(module.CONFIG_FLAGS))
     with contextlib.redirect_stderr(err):
         try:
-            cli.parse_flags_one_line(["train", *config_flags.accept_no_underscore(
-                argv, config_flags.bool_flag_names(train.CONFIG_FLAGS))])
+            cli.parse_flags_one_line([program, *argv])
             if not probe:
-                train.main([])
+                module.main([program])
                 code = 0
         except SystemExit as e:
             code = e.code
     report = {"code": code, "stderr": err.getvalue()}
-    report["config"] = {f: str(train.FLAGS[n].value) for f, n in train.CONFIG_FLAGS.items()}
+    if program == "train":
+        report["config"] = {f: str(module.FLAGS[n].value)
+                            for f, n in module.CONFIG_FLAGS.items()}
     out.append(report)
 print("RESULTS" + json.dumps(out))
 """
@@ -81,6 +108,8 @@ def test_bad_input_is_one_line_and_no_traceback(hopper_file, tmp_path):
     bad["not_hdf5"].write_text("not an hdf5 file\n")
     data = ["--env=hopper-random", f"--dataset={hopper_file}", *TINY]
     never = tmp_path / "never"
+    held = RunFolder(tmp_path / "held")
+    held.open({"held": True}, {})
     cases = {
         "hidden=abc": ([*data, "--hidden=abc"], "--hidden: expected comma-separated integers"),
         "K=0": ([*data, "--K=0"], "K (num_members) must be >= 1"),
@@ -103,15 +132,27 @@ def test_bad_input_is_one_line_and_no_traceback(hopper_file, tmp_path):
         "nan": (["--env=hopper-random", f"--dataset={bad['nan']}", *TINY], "nan"),
         "not_hdf5": (["--env=hopper-random", f"--dataset={bad['not_hdf5']}", *TINY], "hdf5"),
         "obs_size": (["--env=halfcheetah-random", f"--dataset={hopper_file}", *TINY], "11"),
+        # a folder another process holds (this test's): refused naming it, untouched
+        "busy": ([*data, f"--out={held.path}"], f"in use by another run (pid {os.getpid()}"),
+        # the other programs, after train's cases (one program's flags at a time)
+        "bench_ks_abc": (["benchmark", "--ks=abc"], "--ks: expected comma-separated integers"),
+        "bench_ks_0": (["benchmark", "--ks=0"], "--ks: every value must be >= 1"),
+        "bench_sections": (["benchmark", "--sections=foo"], "unknown sections ['foo']"),
+        "collect_env": (["collect", "--env=ant"], "--env=ant: value should be one of"),
     }
-    argvs = [[*argv, f"--out={never}"] if not any(a.startswith("--out") for a in argv)
-             else argv for argv, _ in cases.values()]
+    argvs = [argv if argv[0] in ("benchmark", "collect") or any(
+        a.startswith("--out") for a in argv) else [*argv, f"--out={never}"]
+        for argv, _ in cases.values()]
+    before = sorted(p.name for p in held.path.iterdir())
     for (name, (_, expect)), got in zip(cases.items(), run_many(argvs)):
         lines = got["stderr"].strip().splitlines()
         assert got["code"] == 2, (name, got)
         assert len(lines) == 1 and lines[0].startswith("error:"), (name, got["stderr"])
         assert expect.lower() in lines[0].lower(), (name, lines[0])
     assert not never.exists()
+    assert sorted(p.name for p in held.path.iterdir()) == before
+    assert json.loads(held.config_path.read_text())["identity"] == {"held": True}
+    held.close()
 
 
 def test_every_config_field_is_a_flag_with_its_default():
@@ -151,9 +192,19 @@ def test_demo_with_two_intervals_and_nothing_else(tmp_path):
     evals = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in evals] == [1000, 2000]
     assert "the demo data's own episodes score 4.1" in proc.stdout
-    assert (out / "learning_curve.png").stat().st_size > 10_000
-    assert json.loads((out / "config.json").read_text())["source"] == "demo"
+    assert (out / "learning_curves.png").stat().st_size > 10_000  # plot's name too
+    config = json.loads((out / "config.json").read_text())
+    assert config["source"] == "demo"
+    # the settings the run used: the demo's where no flag was given, not the defaults
+    assert {k: config["flags"][k] for k in ("steps", "eval_every", "eval_episodes",
+                                            "checkpoint_every")} == {
+        "steps": 2000, "eval_every": 1000, "eval_episodes": 5, "checkpoint_every": 5000}
     assert "Traceback" not in proc.stderr
+    assert "nan" not in proc.stdout.lower()  # no "nan upd/s" before a chunk is timed
+    for path in out.rglob("*.json*"):  # strict JSON, every line of every file
+        for line in path.read_text().splitlines() if path.suffix == ".jsonl" else [
+                path.read_text()]:
+            strict_json.loads(line)
 
 
 def test_tensorboard_writer_writes_every_numeric_record_field(tmp_path):
@@ -179,3 +230,16 @@ def test_tensorboard_writer_writes_every_numeric_record_field(tmp_path):
             tags[v.tag] = (event.step, v.simple_value)
     assert tags == {"train/train/critic_loss": (10, 2.5), "train/diag/q_heads/0": (10, 1.0),
                     "train/diag/q_heads/1": (10, 2.0)}
+
+
+def test_the_interrupt_message_says_what_is_on_disk(tmp_path):
+    from experiments.train_report import interrupted_message
+    from mimoq_jax.chunks import Interrupted
+    empty = interrupted_message(KeyboardInterrupt(), None)
+    assert "no checkpoint yet (stopped during start-up)" in empty
+    folder = RunFolder(tmp_path / "run")
+    assert "no checkpoint yet" in interrupted_message(
+        Interrupted(0, "SIGINT", None), folder.path)
+    folder.save_checkpoint(300, {"w": np.zeros(2)}, {"step": 300})
+    said = interrupted_message(Interrupted(300, "SIGTERM", 300), folder.path)
+    assert said.startswith("interrupted at step 300: newest checkpoint at step 300")

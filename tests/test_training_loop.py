@@ -110,10 +110,12 @@ def test_stop_checkpoints_at_once_and_the_resumed_run_equals_an_uninterrupted_on
     assert time.perf_counter() - t0 < 60
     assert folder.checkpoints.steps() == [stopped.value.step] and stopped.value.step < 300
     train(agent(), dataset, [{}], OPTS, folder, Collect())  # the same call resumes
-    # train/* average the chunk that ended at an evaluation; chunks are cut differently
-    comparable = lambda f: [{k: v for k, v in r.items() if not k.startswith("train/")}
-                            for r in records.read_jsonl(f.eval_path)]
-    assert comparable(folder) == comparable(ref_folder)
+    # every record alike, train/* included (step windows), but for the time fields
+    comparable = lambda path: [{k: v for k, v in r.items()
+                                if k not in ("wall_time", "updates_per_s")}
+                               for r in records.read_jsonl(path)]
+    for name in (records.EVAL_FILE, records.TRAIN_FILE):
+        assert comparable(folder.path / name) == comparable(ref_folder.path / name), name
     for a, b in zip(leaves(folder, 300), leaves(ref_folder, 300)):
         np.testing.assert_array_equal(a, b)
 
@@ -134,8 +136,9 @@ def test_a_stop_during_a_long_chunk_is_answered_before_it_ends(dataset, tmp_path
         return in_background(fn, stop_request, **kw)
 
     monkeypatch.setattr(chunks, "run_in_background", start_then_stop)
-    with pytest.raises(chunks.Interrupted):
+    with pytest.raises(chunks.Interrupted) as stopped:
         train(agent(), dataset, [{}], opts, folder, Collect(), stop)
+    assert stopped.value.checkpoint_step is None  # the message must not claim one
     answered = time.perf_counter() - started["t"]
     chunks.wait_for_background()
     assert answered < 3 and time.perf_counter() - started["t"] > answered + 1
@@ -150,7 +153,7 @@ def test_one_row_diverges_the_others_go_on(dataset, tmp_path):
     evals = records.read_jsonl(bad.eval_path)
     broken = [r for r in evals if r["row"] == 1]
     assert broken[-1]["diverged"] and broken[-1]["diverged_step"] > 0
-    assert all(np.isnan(r["normalized_score"]) for r in broken if r["diverged"])
+    assert all(r["normalized_score"] is None for r in broken if r["diverged"])  # NaN
     healthy = [r for r in evals if r["row"] == 0]
     assert not any(r["diverged"] for r in healthy)
     assert healthy == [r for r in records.read_jsonl(good.eval_path) if r["row"] == 0]
@@ -213,18 +216,24 @@ def test_choose_chunk_size_fits_the_target():
     assert chunks.choose_chunk_size(10.0, 2.0) == chunks.CHUNK_SIZES[0]
 
 
-def test_masked_metrics_reduce_like_update_n():
-    t = 6
-    rng = np.random.default_rng(0)
-    infos = {"critic_loss": rng.normal(size=t), "q_abs_max": rng.uniform(size=t),
-             "actor_loss": rng.normal(size=t), "policy_updated": np.array([1., 0] * 3),
-             "nonfinite": np.array([0., 1, 0, 0, 1, 1]), "q_heads": rng.normal(size=(t, 2))}
-    out = chunks.combine_step_metrics({k: jnp.asarray(v) for k, v in infos.items()}, 4)
-    np.testing.assert_allclose(out["critic_loss"], infos["critic_loss"][:4].mean(), rtol=1e-6)
-    np.testing.assert_allclose(out["q_abs_max"], infos["q_abs_max"][:4].max())
-    np.testing.assert_allclose(out["actor_loss"], infos["actor_loss"][[0, 2]].mean(), rtol=1e-6)
-    assert float(out["nonfinite"]) == 1.0
-    np.testing.assert_allclose(out["q_heads"], infos["q_heads"][:4].mean(0), rtol=1e-6)
+def test_masked_chunk_steps_reduce_like_update_n():
+    """A chunk's per-step metrics, summed over a window, are what ``update_n`` reports for
+    the same steps, and the steps past ``n_active`` leave the state alone."""
+    from mimoq_jax import windows
+    from mimoq_jax.data.random_data import random_action_dataset
+    from mimoq_jax.data.replay import to_device
+    a = agent()
+    data = to_device(random_action_dataset("Hopper-v5", 200, seed=0))
+    state = a.init(jax.random.PRNGKey(0))
+    want_state, want = jax.jit(lambda s: a.update_n(s, data, 5))(state)
+    got_state, per_step = jax.jit(lambda s: chunks.MaskedChunks(a).update_n(
+        s, (data, np.int32(5)), 8))(state)
+    jax.tree.map(np.testing.assert_array_equal, got_state, want_state)
+    rows = {k: np.asarray(v)[None] for k, v in per_step.items()}  # one row
+    got = windows.means(windows.add(windows.Window(), rows, 5))
+    assert got.keys() == want.keys()
+    for k in want:
+        np.testing.assert_allclose(got[k][0], want[k], rtol=1e-5, atol=1e-7, err_msg=k)
 
 
 def test_divergence_marks_rows_once():
@@ -248,6 +257,7 @@ def test_identity_differences_name_the_keys():
 def test_records_round_trip_a_cut_line(tmp_path):
     path = tmp_path / "m.jsonl"
     path.write_text(json.dumps({"step": 1, "x": [1.0, 2.0]}) + "\n" + '{"step": 2, "x')
-    assert records.read_jsonl(path) == [{"step": 1, "x": [1.0, 2.0]}]
+    with pytest.warns(records.SkippedRecord, match=r"m\.jsonl:2: skipped a corrupt record"):
+        assert records.read_jsonl(path) == [{"step": 1, "x": [1.0, 2.0]}]
     records.truncate_jsonl(path, 0)
     assert records.read_jsonl(path) == []

@@ -36,6 +36,21 @@ def as_f32(value, default) -> jax.Array:
     return jnp.asarray(default if value is None else value, jnp.float32)
 
 
+def check_algo(agent_name: str, config, algos: tuple[str, ...]) -> None:
+    """Refuse a config whose ``algo`` this agent does not run."""
+    if config.algo not in algos:
+        raise ValueError(f"{agent_name} runs algo {'/'.join(algos)}, "
+                         f"got config.algo={config.algo!r}")
+
+
+def check_sweepable(agent_name: str, hparams: dict, sweepable: tuple[str, ...]) -> None:
+    """Refuse an ``init`` keyword that is not one of the agent's ``sweepable()`` names."""
+    unknown = sorted(set(hparams) - set(sweepable))
+    if unknown:
+        raise TypeError(f"{agent_name}.init: {', '.join(unknown)} cannot be swept; "
+                        f"sweepable: {', '.join(sweepable)}")
+
+
 @dataclasses.dataclass(frozen=True)
 class PluginAgent(MIMOQ):
     """MIMO-Q's agent with the algorithm's own scalars as ``hparams`` leaves.
@@ -57,16 +72,11 @@ class PluginAgent(MIMOQ):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.config.algo not in self.ALGOS:
-            raise ValueError(f"{type(self).__name__} runs algo {'/'.join(self.ALGOS)}, "
-                             f"got config.algo={self.config.algo!r}")
+        check_algo(type(self).__name__, self.config, self.ALGOS)
 
     def init(self, key: jax.Array, **hparams) -> TrainState:
         """A fresh state; every keyword (a name of ``sweepable()``) may be a traced scalar."""
-        unknown = sorted(set(hparams) - set(self.sweepable()))
-        if unknown:
-            raise TypeError(f"{type(self).__name__}.init: {', '.join(unknown)} cannot be "
-                            f"swept; sweepable: {', '.join(self.sweepable())}")
+        check_sweepable(type(self).__name__, hparams, self.sweepable())
         state = super().init(key, **{k: v for k, v in hparams.items() if k in BASE_SWEEPABLE})
         if self.HPARAMS is not None:
             own = {name: as_f32(hparams.get(name), getattr(self.config, name))

@@ -31,14 +31,24 @@ def synthetic_data(size: int, obs_dim: int, act_dim: int, seed: int = 0
     return {k: jnp.asarray(arrays[k], jnp.float32) for k in BATCH_KEYS}
 
 
-def build_agent(config: Config, obs_dim: int, act_dim: int):
-    """The agent a config names, through the algorithm registry where there is one."""
+def with_episodes(data: dict[str, jax.Array], length: int = 1000) -> dict[str, np.ndarray]:
+    """``data`` on the host with ``timeouts`` closing an episode every ``length`` rows:
+    what an agent's data transforms (state and reward statistics) are read from."""
+    host = {k: np.asarray(v) for k, v in data.items()}
+    rows = host["rewards"].shape[0]
+    host["timeouts"] = (np.arange(rows) % length == length - 1).astype(np.float32)
+    return host
+
+
+def build_agent(config: Config, obs_dim: int, act_dim: int, data: dict | None = None):
+    """The agent a config names, through the algorithm registry where there is one;
+    ``data`` (a transition dict with ``timeouts``) for the transforms it switches on."""
     try:
         from mimoq_jax.algorithms import make_agent
     except ImportError:  # only MIMO-Q (and its ensemble critic) exists
         from mimoq_jax.agent import MIMOQ
         return MIMOQ(config, obs_dim, act_dim)
-    return make_agent(config, obs_dim, act_dim)
+    return make_agent(config, obs_dim, act_dim, data)
 
 
 def variant_config(settings: Settings, critic: str, batching: str, k: int,

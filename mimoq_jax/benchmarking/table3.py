@@ -6,7 +6,8 @@ from __future__ import annotations
 from typing import Any
 
 from mimoq_jax import profiling
-from mimoq_jax.benchmarking.fixtures import TrainPath, build_agent, synthetic_data
+from mimoq_jax.benchmarking.fixtures import (TrainPath, build_agent, synthetic_data,
+                                             with_episodes)
 from mimoq_jax.benchmarking.settings import Settings
 from mimoq_jax.benchmarking.timing import log, measure, ms_summary
 from mimoq_jax.config import Config
@@ -42,8 +43,10 @@ def paper_config(algo: str, env: str, settings: Settings) -> Config:
             return Config(critic="ensemble", batch_size=settings.batch_size,
                           hidden_dims=settings.hidden, actor_hidden_dims=settings.hidden,
                           **preset)
-    return Config(algo=algo, batch_size=settings.batch_size, hidden_dims=settings.hidden,
-                  actor_hidden_dims=settings.hidden, **preset)
+    # The benchmark's sizes win over a preset's own (TD3-BC's and IQL's 2 x 256, batch 256).
+    return Config(algo=algo, **{**preset, "batch_size": settings.batch_size,
+                                "hidden_dims": settings.hidden,
+                                "actor_hidden_dims": settings.hidden})
 
 
 def paper_ratios() -> dict[str, dict[str, float]]:
@@ -60,10 +63,11 @@ def run_algorithms(settings: Settings) -> dict[str, Any]:
     entries, runners = [], []
     for env, (obs_dim, act_dim) in SHAPES.items():
         data = synthetic_data(settings.dataset_size, obs_dim, act_dim)
+        episodes = with_episodes(data)  # the statistics of TD3-BC's / IQL's transforms
         placed = None
         for algo in algos:
             config = paper_config(algo, env, settings)
-            agent = build_agent(config, obs_dim, act_dim)
+            agent = build_agent(config, obs_dim, act_dim, episodes)
             path = TrainPath(agent, data, placed=placed)
             placed = path.placed
             _, compiled, _, compile_s = path.analyse(settings.algorithm_steps)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import json
+import math
 import time
 from importlib import metadata
 from pathlib import Path
@@ -163,7 +164,9 @@ def load_run(path: Path, state_template, obs_dim: int, act_dim: int):
                                   state_template.actor_params),
     }
     tree, extra = load_checkpoint(path, template)
-    snapshots = [{"step": s["step"], "eval_return": s["eval_return"],
+    # A NaN return was written as null (strict JSON); it reads back as NaN.
+    snapshots = [{"step": s["step"], "eval_return": math.nan if s["eval_return"] is None
+                  else s["eval_return"],
                   "params": jax.tree.map(lambda x, i=i: x[i], tree["snapshots"])}
                  for i, s in enumerate(extra["snapshots"])]
     return tree["state"], tree["buffer"], snapshots, extra

@@ -1,0 +1,85 @@
+"""The results campaign: every (row, set, seed) run at its budget, listed and run.
+
+    python -m experiments.campaign --list [--markdown]      # every run and its state
+    python -m experiments.campaign --run --max_runs=2 --core=1
+    python -m experiments.campaign --run --rows=mimoq,edac --dry_run
+    python -m experiments.plot results/campaign --out=docs/campaign   # table and curves
+
+Rows, sets, seeds and budgets are ``experiments.campaign_queue.ROWS`` / ``SETS``. A run
+trains in ``runs/campaign/<row>/<set>/seed<i>`` (resumed from its checkpoints when started
+again) and, when it ends with exit 0, its records are published to
+``results/campaign/<row>/<set>/seed<i>/``: that makes it done. A run that another runner,
+or a train started by hand, is running is skipped, so two runners (``--core=0``,
+``--core=1``) can share the queue; stopping a runner (Ctrl-C, SIGTERM) stops its run with a
+checkpoint, and starting it again continues.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from pathlib import Path
+
+from absl import app, flags
+
+from experiments import campaign_queue as cq
+from experiments.cli import parse_flags_one_line, run_reporting
+from mimoq_jax.errors import UserError
+
+FLAGS = flags.FLAGS
+
+flags.DEFINE_bool("list", False, "print every run with its state (done, running, finished, "
+                  "partial, todo) and the totals")
+flags.DEFINE_bool("markdown", False, "with --list: rows x sets as a markdown table")
+flags.DEFINE_bool("run", False, "train the next runs that are not done, one at a time, and "
+                  "publish each that ends well")
+flags.DEFINE_bool("dry_run", False, "print the commands --run would execute, run nothing")
+flags.DEFINE_integer("max_runs", 0, "with --run: stop after this many trainings (0: all)")
+flags.DEFINE_list("rows", None, f"rows to take, default all: {', '.join(cq.ROW_BY_NAME)}")
+flags.DEFINE_integer("core", 1, "CPU core the runs are pinned to (taskset -c)")
+flags.DEFINE_string("data_dir", cq.Layout.data_dir, "folder holding <set>.hdf5")
+flags.DEFINE_string("runs_dir", str(cq.Layout.runs), "folder of the run folders and logs")
+flags.DEFINE_string("results_dir", str(cq.Layout.results), "folder the records are "
+                    "published to")
+
+
+def layout() -> cq.Layout:
+    return cq.Layout(Path(FLAGS.runs_dir), Path(FLAGS.results_dir), FLAGS.data_dir)
+
+
+def main(argv: list[str]) -> None:
+    def body() -> None:
+        if len(argv) > 1:
+            raise UserError(f"unexpected argument {argv[1]!r}; see --help")
+        if sum((FLAGS.list, FLAGS.run or FLAGS.dry_run)) != 1:
+            raise UserError("give one of --list, --run, --dry_run")
+        if FLAGS.max_runs < 0:
+            raise UserError(f"--max_runs must be >= 0, got {FLAGS.max_runs}")
+        where = layout()
+        runs = cq.queue(cq.select_rows(FLAGS.rows))
+        states = cq.states(runs, where)
+        if FLAGS.list:
+            print(cq.list_markdown(states) if FLAGS.markdown else cq.list_text(states))
+            return
+        cq.check_data([x.run for x in states if x.state not in (cq.DONE, cq.FINISHED)],
+                      where)
+        if FLAGS.dry_run:
+            print("\n".join(cq.dry_run_lines(states, where, FLAGS.core, FLAGS.max_runs))
+                  or "nothing to run")
+            return
+        outcome = cq.run_queue(runs, where, FLAGS.core, FLAGS.max_runs)
+        print(f"trained {len(outcome.trained)}, published {len(outcome.published)}, "
+              f"failed {len(outcome.failed)}")
+        print(cq.totals(cq.states(runs, where)))
+        if outcome.failed:
+            raise UserError(f"failed: {', '.join(outcome.failed)}")
+
+    # SIGTERM stops like Ctrl-C: the run in progress is asked to checkpoint and exit.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    run_reporting(body, verbosity=FLAGS.verbosity,
+                  interrupted="interrupted: the run in progress checkpointed; --run again "
+                              "continues")
+
+
+if __name__ == "__main__":
+    app.run(main, argv=sys.argv, flags_parser=parse_flags_one_line)

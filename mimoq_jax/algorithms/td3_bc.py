@@ -1,0 +1,199 @@
+"""TD3+BC (Fujimoto & Gu 2021, "A Minimalist Approach to Offline Reinforcement Learning").
+
+TD3 with a behaviour-cloning term in the actor loss and normalised states. Every step,
+each of the K (= 2) critics regresses to the clipped double-Q target with target policy
+smoothing:
+
+    a~ = clip(pi_bar(s') + clip(eps, -c, c), -1, 1),    eps ~ N(0, sigma^2)
+    y  = r + gamma (1 - d) min_k Q_bar_k(s', a~)
+    L_Q(theta) = sum_k E_(s,a)~D [ (Q_k(s, a) - y)^2 ]
+
+and every ``policy_freq`` (= 2) steps the deterministic actor takes one step on
+
+    lambda = alpha / E_s |Q_1(s, pi(s))|          (no gradient through lambda)
+    L_pi(phi) = - lambda E_s [ Q_1(s, pi(s)) ] + E_(s,a)~D [ mean_j (pi(s)_j - a_j)^2 ]
+
+after which the target actor and target critics move by Polyak averaging,
+``theta_bar <- tau theta + (1 - tau) theta_bar``. ``sigma = policy_noise`` (0.2),
+``c = noise_clip`` (0.5), ``alpha = td3bc_alpha`` (2.5), ``tau`` (5e-3); states
+``(s - mean) / (std + 1e-3)`` over the dataset (``normalize_states``). As in the authors'
+code (``TD3_BC.py``): the actor and target step follows the critic step of the same
+update and sees its new critic; the step counter is incremented first, so the first actor
+step is the ``policy_freq``-th update; the BC term is the element mean over batch and
+action dimensions (``F.mse_loss``).
+
+Source: https://github.com/sfujim/TD3_BC (paper: arXiv 2106.06860).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from mimoq_jax.agent import (TD3BC_ACTOR_METRICS, Metrics, Params, action_distance,
+                             q_head_diagnostics)
+from mimoq_jax.algorithms.base import adam, check_sweepable
+from mimoq_jax.algorithms.common import (adam_step, behaviour_mse, check_config,
+                                         deterministic_act, hparams_leaf, init_critic, pick,
+                                         q_heads, regress_critic, update_n)
+from mimoq_jax.config import Config
+from mimoq_jax.data.transforms import DataStats
+from mimoq_jax.networks import DeterministicActor, EnsembleCritic
+
+
+@struct.dataclass
+class TD3BCHParams:
+    td3bc_alpha: jax.Array
+    policy_noise: jax.Array
+    noise_clip: jax.Array
+
+
+@struct.dataclass
+class TD3BCState:
+    actor_params: Params
+    target_actor_params: Params
+    critic_params: Params
+    target_critic_params: Params
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    hparams: TD3BCHParams
+    key: jax.Array
+    step: jax.Array  # int32 scalar, shared by all seeds
+
+
+def smoothed_target_action(next_action: jax.Array, noise: jax.Array, noise_std: jax.Array,
+                           noise_clip: jax.Array) -> jax.Array:
+    """``clip(pi_bar(s') + clip(noise_std * noise, -noise_clip, noise_clip), -1, 1)``;
+    ``next_action``, ``noise ~ N(0, 1)``: ``(B, a)``."""
+    eps = jnp.clip(noise_std * noise, -noise_clip, noise_clip)
+    return jnp.clip(next_action + eps, -1.0, 1.0)
+
+
+def actor_loss(q_pi: jax.Array, policy_action: jax.Array, action: jax.Array,
+               alpha: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``-lambda mean(q_pi) + mean((pi - a)^2)`` with ``lambda = alpha / mean|q_pi|`` held
+    constant; ``q_pi (B,)``, actions ``(B, a)`` -> ``(loss, lambda, bc term)``."""
+    lmbda = alpha / jax.lax.stop_gradient(jnp.mean(jnp.abs(q_pi)))
+    bc = behaviour_mse(policy_action, action)
+    return -lmbda * jnp.mean(q_pi) + bc, lmbda, bc
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3BC:
+    """TD3 + behaviour cloning (sweepable: ``actor_lr``, ``critic_lr``, ``td3bc_alpha``,
+    ``policy_noise``, ``noise_clip``)."""
+
+    config: Config
+    obs_dim: int
+    act_dim: int
+    stats: DataStats = DataStats()
+
+    ALGOS: ClassVar[tuple[str, ...]] = ("td3_bc",)
+    FINITE: ClassVar[tuple[str, ...]] = ("critic_loss", "q_abs_max", "actor_loss")
+
+    __post_init__ = check_config
+    update_n = update_n
+    act = deterministic_act  # evaluated as the others are; a key changes nothing
+
+    @classmethod
+    def sweepable(cls) -> tuple[str, ...]:
+        own = tuple(f.name for f in dataclasses.fields(TD3BCHParams))
+        return ("actor_lr", "critic_lr") + own
+
+    @property
+    def actor(self) -> DeterministicActor:
+        return DeterministicActor(tuple(self.config.actor_hidden_dims), self.act_dim)
+
+    @property
+    def critic(self) -> EnsembleCritic:
+        return EnsembleCritic(tuple(self.config.hidden_dims), self.config.num_members)
+
+    def init(self, key: jax.Array, **hparams) -> TD3BCState:
+        """A fresh state, targets equal to the online nets; any keyword of
+        ``sweepable()`` may be a traced scalar."""
+        check_sweepable(type(self).__name__, hparams, self.sweepable())
+        actor_lr, critic_lr = (pick(hparams, self.config, n) for n in ("actor_lr", "critic_lr"))
+        key, actor_key, critic_key = jax.random.split(key, 3)
+        actor_params = self.actor.init(actor_key, jnp.zeros((1, self.obs_dim)))
+        critic_params = init_critic(self.critic, critic_key, self.obs_dim, self.act_dim)
+        return TD3BCState(
+            actor_params=actor_params, target_actor_params=actor_params,
+            critic_params=critic_params, target_critic_params=critic_params,
+            actor_opt_state=adam(actor_lr).init(actor_params),
+            critic_opt_state=adam(critic_lr).init(critic_params),
+            hparams=hparams_leaf(TD3BCHParams, self.config, hparams), key=key,
+            step=jnp.zeros((), jnp.int32))
+
+    # ------------------------------------------------------------ the steps
+    def target(self, state: TD3BCState, batch: dict, key: jax.Array) -> jax.Array:
+        """``y = r + gamma (1 - d) min_k Q_bar_k(s', a~)``, ``(B,)``."""
+        hp, next_obs = state.hparams, batch["next_observations"]
+        next_action = self.actor.apply(state.target_actor_params, next_obs)
+        noise = jax.random.normal(key, next_action.shape, next_action.dtype)
+        smoothed = smoothed_target_action(next_action, noise, hp.policy_noise, hp.noise_clip)
+        next_q = q_heads(self.critic, state.target_critic_params, next_obs, smoothed)
+        return batch["rewards"] + self.config.gamma * (1.0 - batch["terminals"]) * jnp.min(
+            next_q, axis=0)
+
+    def critic_step(self, state: TD3BCState, batch: dict, key: jax.Array
+                    ) -> tuple[TD3BCState, Metrics]:
+        """Every critic to the clipped double-Q target ``y`` (``L_Q``)."""
+        return regress_critic(self, state, batch, self.target(state, batch, key))
+
+    def actor_step(self, state: TD3BCState, batch: dict) -> tuple[TD3BCState, Metrics]:
+        """The actor step on ``L_pi``, then Polyak of the target actor and critics."""
+        c, obs = self.config, batch["observations"]
+
+        def loss_fn(actor_params):
+            pi = self.actor.apply(actor_params, obs)
+            q_pi = q_heads(self.critic, state.critic_params, obs, pi)[0]  # Q_1 only
+            loss, lmbda, bc = actor_loss(q_pi, pi, batch["actions"], state.hparams.td3bc_alpha)
+            return loss, (lmbda, bc, q_pi)
+
+        (loss, (lmbda, bc, q_pi)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.actor_params)
+        params, opt_state = adam_step(adam(c.actor_lr), state.actor_params, grads,
+                                      state.actor_opt_state)
+        state = state.replace(
+            actor_params=params, actor_opt_state=opt_state,
+            target_actor_params=optax.incremental_update(params, state.target_actor_params,
+                                                         c.tau),
+            target_critic_params=optax.incremental_update(
+                state.critic_params, state.target_critic_params, c.tau))
+        return state, {"actor_loss": loss, "td3bc_lambda": lmbda, "td3bc_bc_loss": bc,
+                       "td3bc_q_pi": jnp.mean(q_pi)}
+
+    def skip_actor_step(self, state: TD3BCState, batch: dict) -> tuple[TD3BCState, Metrics]:
+        # Placeholders of the actor metrics (agent.ACTOR_METRICS): every reducer leaves
+        # these steps out.
+        return state, {name: jnp.zeros((), jnp.float32) for name in TD3BC_ACTOR_METRICS}
+
+    # ----------------------------------------------------------------- update
+    def update(self, state: TD3BCState, batch: dict) -> tuple[TD3BCState, Metrics]:
+        """Critic step; actor + target step when ``(step + 1) % policy_freq == 0``."""
+        batch = self.stats.transform_batch(batch)
+        key, noise_key = jax.random.split(state.key)
+        state, info = self.critic_step(state, batch, noise_key)
+        do_policy = (state.step + 1) % self.config.policy_freq == 0
+        state, actor_info = jax.lax.cond(do_policy, self.actor_step, self.skip_actor_step,
+                                         state, batch)
+        state = state.replace(key=key, step=state.step + 1)
+        return state, {**info, **actor_info, "policy_updated": do_policy.astype(jnp.float32)}
+
+    # ----------------------------------------------------------- diagnostics
+    def diagnostics(self, state: TD3BCState, batch: dict, key: jax.Array) -> Metrics:
+        """The critics' disagreement at dataset and at policy actions (``q_head_diagnostics``)
+        and the policy action's distance from the data (``key`` unused)."""
+        del key
+        batch = self.stats.transform_batch(batch)
+        obs = batch["observations"]
+        pi = self.actor.apply(state.actor_params, obs)
+        q_data = q_heads(self.critic, state.critic_params, obs, batch["actions"])
+        q_pi = q_heads(self.critic, state.critic_params, obs, pi)
+        return {**q_head_diagnostics(q_data, q_pi),
+                "action_distance": action_distance(pi, batch["actions"])}

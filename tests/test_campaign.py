@@ -1,0 +1,353 @@
+"""Tests for the results campaign (``experiments.campaign``) and its table and curves
+(``experiments.plot`` on a results root), on fake run folders written here: no training."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from experiments import campaign_queue as cq
+from experiments import plot
+from mimoq_jax import records, results
+from mimoq_jax.data import write_d4rl
+
+ROOT = Path(__file__).resolve().parents[1]
+REF = (0.0, 100.0)  # reference returns of the fake data: a return of 50 scores 50.0
+
+
+def tiny_mixed_file(path: Path) -> Path:
+    """20 rows in three parts (policy 50 %, noisy 25 %, random 25 %), designed so that the
+    complete episodes' mean returns are: policy 50 and 50, noisy 10, random 2 and 3; a whole
+    file of 23; the last random rows end an episode, so nothing is cut off."""
+    rewards = np.array([10.0] * 10 + [2.0] * 5 + [1.0] * 5, np.float32)
+    ends = np.zeros(20, bool)
+    ends[[4, 9, 14, 16, 19]] = True
+    data = {"observations": np.zeros((20, 11), np.float32),
+            "actions": np.zeros((20, 3), np.float32), "rewards": rewards,
+            "next_observations": np.zeros((20, 11), np.float32),
+            "terminals": ends, "timeouts": np.zeros(20, bool)}
+    write_d4rl(path, data, attrs={"env_id": "Hopper-v5"})
+    with h5py.File(path, "a") as f:  # as the shared files store it: a JSON string
+        f.attrs["policies"] = json.dumps([["pol", 0.5], ["pol@0.5", 0.25], ["random", 0.25]])
+    return path
+
+
+@pytest.fixture()
+def data_dir(tmp_path: Path) -> Path:
+    d = tmp_path / "data"
+    d.mkdir()
+    tiny_mixed_file(d / "hopper-mixed.hdf5")
+    shutil.copy(d / "hopper-mixed.hdf5", d / "walker2d-mixed.hdf5")
+    return d
+
+
+@pytest.fixture()
+def layout(tmp_path: Path, data_dir: Path) -> cq.Layout:
+    return cq.Layout(tmp_path / "runs", tmp_path / "results", str(data_dir))
+
+
+def write_fake_run(folder: Path, data: Path, scores: dict[int, float], algo: str = "mimoq",
+                   env: str = "hopper-medium-replay", budget: int | None = None,
+                   members: int = 10, actor: tuple[int, ...] = (256, 256)) -> None:
+    """A finished one-seed run folder as train leaves it, made with the records module's
+    writers: ``scores`` step -> normalised score at that evaluation."""
+    folder.mkdir(parents=True)
+    steps = sorted(scores)
+    grid, none = [{}], records.Divergence.none(1)
+    records.write_json(folder / records.CONFIG_FILE, {
+        "algo": algo, "env": env, "source": "file", "ref_scores": list(REF),
+        "steps": budget or steps[-1],
+        "identity": {"config": {"algo": algo, "num_members": members,
+                                "hidden_dims": [256, 256], "actor_hidden_dims": list(actor)},
+                     "data": {"path": str(data.resolve()), "sha256": "feed"},
+                     "evaluation": {"env": {"gym_id": "Hopper-v5"}}, "seeds": 1}})
+    with open(folder / records.EVAL_FILE, "w") as f:
+        for step in steps:
+            for rec in records.eval_records(step, grid, 1, np.array([[scores[step]]]),
+                                            np.array([scores[step]]), none.diverged,
+                                            none.step, {}, {}):
+                f.write(json.dumps(rec) + "\n")
+    with open(folder / records.TRAIN_FILE, "w") as f:
+        for step in steps:
+            for rec in records.train_records(step, 1.0, 50.0, grid, 1, none.diverged,
+                                             {"critic_loss": np.array([1.0])}, {}):
+                f.write(json.dumps(rec) + "\n")
+    records.write_json(folder / records.SUMMARY_FILE, records.final_scores_summary(
+        grid, 1, np.array([scores[steps[-1]]]), none, steps[-1]))
+    (folder / records.CHECKPOINT_DIR).mkdir()
+    (folder / records.CHECKPOINT_DIR / f"ckpt_{steps[-1]:010d}.npz").write_bytes(b"x")
+
+
+# ------------------------------------------------------------------------ the queue
+
+
+def test_queue_rows_sets_and_the_exact_command() -> None:
+    runs = cq.queue(list(cq.ROWS))
+    assert len(runs) == 3 * 6 * 2 + 6 * 3 + 3 * 2 * 4 + 2 * 2 * 2 == 86
+    assert [r.row.name for r in runs[:1]] == ["bc"] and runs[-1].key == "pbrl/walker2d-mixed/seed1"
+    # Seed 0 on every set of a row before its seed 1.
+    mimoq = [r.key for r in runs if r.row.name == "mimoq"]
+    assert mimoq[:7] == [f"mimoq/{s}/seed0" for s in cq.SETS] + ["mimoq/hopper-trpo/seed1"]
+    budgets = {r.row.name: r.row.steps for r in runs}
+    assert budgets["cql"] == 50_000 and budgets["pbrl"] == 20_000 and budgets["edac"] == 100_000
+    assert {r.set_name for r in runs if r.row.name == "mimoq_k1"} == {
+        "hopper-mixed", "walker2d-mixed", "walker2d-trpo"}
+    run = next(r for r in runs if r.key == "mimoq/hopper-mixed/seed0")
+    # As the lead started it by hand: the same command resumes that folder.
+    assert " ".join(cq.train_argv(run, cq.Layout())) == (
+        "python -m experiments.train --env=hopper-medium-replay "
+        "--dataset=../shared/data/hopper-mixed.hdf5 --seeds=1 --seed=0 --hidden=256,256 "
+        "--actor_hidden=256,256 --batch_size=256 --steps=100000 --eval_every=10000 "
+        "--eval_episodes=10 --checkpoint_every=10000 --status_seconds=60 "
+        "--out=runs/campaign/mimoq/hopper-mixed/seed0")
+    edac = next(r for r in runs if r.key == "edac/halfcheetah-trpo/seed1")
+    argv = cq.train_argv(edac, cq.Layout())
+    assert argv[-2:] == ["--algo=edac", "--K=10"] and "--env=halfcheetah-medium" in argv
+    assert "--seed=1" in argv and "--dataset=../shared/data/halfcheetah-trpo.hdf5" in argv
+    with pytest.raises(Exception, match="unknown row"):
+        cq.select_rows(["mimoq", "nope"])
+
+
+def run_campaign(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.campaign", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli_dry_run_prints_the_commands_and_refuses_missing_data(layout) -> None:
+    where = [f"--data_dir={layout.data_dir}", f"--runs_dir={layout.runs}",
+             f"--results_dir={layout.results}"]
+    proc = run_campaign("--dry_run", "--rows=cql", "--max_runs=1", "--core=0", *where)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == (
+        f"XLA_FLAGS=--xla_force_host_platform_device_count=1 taskset -c 0 python -m "
+        f"experiments.train --env=hopper-medium-replay --dataset={layout.data_dir}/"
+        f"hopper-mixed.hdf5 --seeds=1 --seed=0 --hidden=256,256 --actor_hidden=256,256 "
+        f"--batch_size=256 --steps=50000 --eval_every=10000 --eval_episodes=10 "
+        f"--checkpoint_every=10000 --status_seconds=60 --out={layout.runs}/cql/hopper-mixed/"
+        f"seed0 --algo=cql >> {layout.runs}/logs/cql-hopper-mixed-seed0.log 2>&1")
+    assert not layout.runs.exists()  # a dry run writes nothing
+    Path(layout.data_dir, "walker2d-mixed.hdf5").unlink()
+    proc = run_campaign("--dry_run", "--rows=cql", *where)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.strip() == (f"error: {layout.data_dir}/walker2d-mixed.hdf5: no such "
+                                   f"data file (--data_dir={layout.data_dir})")
+
+
+def test_states_and_list(layout, data_dir) -> None:
+    rows = cq.select_rows(["cql"])
+    runs = {r.key: r for r in cq.queue(rows)}
+    done, finished, partial, busy = (runs[f"cql/{s}/seed{i}"] for s, i in (
+        ("hopper-mixed", 0), ("walker2d-mixed", 0), ("hopper-mixed", 1), ("walker2d-mixed", 1)))
+    write_fake_run(done.folder(layout), data_dir / "hopper-mixed.hdf5", {10: 1.0})
+    cq.publish(done, layout)
+    write_fake_run(finished.folder(layout), data_dir / "walker2d-mixed.hdf5", {10: 1.0})
+    ckpt = partial.folder(layout) / records.CHECKPOINT_DIR
+    ckpt.mkdir(parents=True)
+    (ckpt / "ckpt_0000020000.npz").write_bytes(b"x")
+    busy.folder(layout).mkdir(parents=True)
+    with open(busy.folder(layout) / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # as train holds its folder while it runs
+        got = {x.run.key: x for x in cq.states(list(runs.values()), layout)}
+        text = cq.list_text(list(got.values()))
+    assert [got[r.key].state for r in (done, finished, partial, busy)] == [
+        "done", "finished", "partial", "running"]
+    assert got[partial.key].step == 20_000 and got[partial.key].steps_left == 30_000
+    assert "cql          hopper-mixed         1  partial   checkpoint at step 20,000" in text
+    assert text.splitlines()[-1] == ("4 runs: 1 done, 1 running, 1 finished, 1 partial, "
+                                     "0 todo; 80,000 of 200,000 gradient steps left")
+    md = cq.list_markdown(list(got.values()))
+    assert "| cql | `--algo=cql` | 50k | s0 done, s1 partial | s0 finished, s1 running |" in md
+    # The flock released: no longer running.
+    assert cq.run_state(busy, layout, {}).state == "todo"
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="needs Linux /proc")
+def test_runs_started_elsewhere_count_as_running(layout, tmp_path: Path) -> None:
+    run = cq.queue(cq.select_rows(["pbrl"]))[0]
+    out = run.folder(layout)
+    out.mkdir(parents=True)
+    # A train started by hand: no lock of ours, only its --out in its command line.
+    hand = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)",
+                             "-m", "experiments.train", f"--out={out}"], cwd=tmp_path)
+    try:
+        for _ in range(50):  # until its command line is visible
+            if cq.live_trainers().get(out.resolve()) == hand.pid:
+                break
+            subprocess.run(["sleep", "0.1"])
+        state = cq.states([run], layout)[0]
+        assert (state.state, state.note) == ("running", f"pid {hand.pid}")
+    finally:
+        hand.kill()
+        hand.wait()
+    # Another runner's claim: held -> running, not claimable; its runner killed -> free.
+    other = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; "
+                              f"f = open({str(run.lock(layout))!r}, 'a'); "
+                              "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); "
+                              "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert other.stdout.readline().strip() == "held"
+        state = cq.states([run], layout)[0]
+        assert (state.state, state.note) == ("running", f"pid {other.pid}")
+        with cq.claimed(run, layout) as mine:
+            assert not mine
+    finally:
+        other.kill()
+        other.wait()
+    assert cq.states([run], layout)[0].state == "todo"
+    with cq.claimed(run, layout) as mine:
+        assert mine and json.loads(run.lock(layout).read_text())["pid"] != other.pid
+        assert cq.states([run], layout)[0].state == "todo"  # not busy to its own runner
+    assert cq.flock_holder(run.lock(layout)) is None  # released
+
+
+# ------------------------------------------------------------------- running, publishing
+
+
+def test_runner_trains_publishes_and_resumes(layout, data_dir) -> None:
+    """A fake train writes a finished run folder; the runner publishes its four record
+    files (no checkpoints) and the run counts done; a second pass trains nothing."""
+    launched = []
+
+    def fake_train(run: cq.Run, where: cq.Layout, core: int) -> int:
+        launched.append((run.key, core))
+        if run.key == "cql/walker2d-mixed/seed0":
+            return 2  # e.g. an unknown flag: the rest of the row must wait
+        write_fake_run(run.folder(where), data_dir / f"{run.set_name}.hdf5",
+                       {10: 5.0 + run.seed})
+        return 0
+
+    runs = cq.queue(cq.select_rows(["cql", "pbrl"]))
+    out = cq.run_queue(runs, layout, core=0, max_runs=3, launch=fake_train, log=lambda m: None)
+    assert launched == [("cql/hopper-mixed/seed0", 0), ("cql/walker2d-mixed/seed0", 0),
+                        ("pbrl/hopper-mixed/seed0", 0)]
+    assert out.published == ["cql/hopper-mixed/seed0", "pbrl/hopper-mixed/seed0"]
+    assert out.failed == ["cql/walker2d-mixed/seed0"]
+    dest = runs[0].published(layout)
+    assert sorted(p.name for p in dest.iterdir()) == sorted(
+        [records.CONFIG_FILE, records.EVAL_FILE, records.TRAIN_FILE, records.SUMMARY_FILE])
+    for name in (records.EVAL_FILE, records.SUMMARY_FILE):
+        assert (dest / name).read_bytes() == (runs[0].folder(layout) / name).read_bytes()
+    assert not [p for p in dest.parent.iterdir() if p.name.startswith(".")]  # no temp left
+    assert cq.flock_holder(runs[0].lock(layout)) is None
+    # The data's level is stored beside the records, for tables made without the data.
+    stored = json.loads((layout.results / "data_levels" / "hopper-mixed.json").read_text())
+    assert [p["score"] for p in stored["parts"]] == [50.0, 10.0, 2.5]
+    got = {x.run.key: x.state for x in cq.states(runs, layout)}
+    assert got["cql/hopper-mixed/seed0"] == "done" and got["cql/walker2d-mixed/seed0"] == "todo"
+    # Started again: the done runs are skipped, the failed one is tried again.
+    launched.clear()
+    cq.run_queue(runs, layout, core=1, max_runs=1, launch=fake_train, log=lambda m: None)
+    assert launched == [("cql/walker2d-mixed/seed0", 1)]
+
+
+def test_publish_is_all_or_nothing(layout, data_dir, monkeypatch) -> None:
+    run = cq.queue(cq.select_rows(["pbrl"]))[0]
+    write_fake_run(run.folder(layout), data_dir / "hopper-mixed.hdf5", {10: 1.0})
+    copied = []
+
+    def failing_copy(src, dst):
+        if len(copied) == 2:
+            raise OSError("disk full")
+        copied.append(dst)
+        return shutil.copyfile(src, dst)
+
+    monkeypatch.setattr(cq.shutil, "copy2", failing_copy)
+    with pytest.raises(OSError, match="disk full"):
+        cq.publish(run, layout)
+    parent = run.published(layout).parent
+    assert list(parent.iterdir()) == []  # neither the run nor a temporary folder
+    assert all(".tmp-" in str(p) for p in copied)  # it was filling a temporary folder
+    assert cq.states([run], layout)[0].state == "finished"
+    # A finished, unpublished run is published without training again.
+    monkeypatch.undo()
+    out = cq.run_queue([run], layout, core=1, launch=lambda *a: pytest.fail("trained"),
+                       log=lambda m: None)
+    assert out.published == [run.key] and out.trained == []
+    assert cq.states([run], layout)[0].state == "done"
+
+
+def test_launch_appends_to_the_log_pinned_to_a_core(layout, monkeypatch) -> None:
+    if shutil.which("taskset") is None:
+        pytest.skip("no taskset")
+    run = cq.queue(cq.select_rows(["pbrl"]))[0]
+    monkeypatch.setattr(cq, "train_argv", lambda r, w: [
+        "python", "-c", "import os, sys; print(os.environ['XLA_FLAGS'], "
+        "sorted(os.sched_getaffinity(0))); sys.exit(3)"])
+    assert cq.launch_train(run, layout, 0) == 3
+    assert cq.launch_train(run, layout, 0) == 3
+    log = run.log(layout).read_text().splitlines()
+    assert len(log) == 4 and log[0].startswith("# ") and "taskset -c 0" in log[0]
+    assert log[1] == log[3] == "--xla_force_host_platform_device_count=1 [0]"
+
+
+# ------------------------------------------------------------------ table and curves
+
+
+def fake_results(root: Path, data: Path) -> None:
+    """Two rows on one mixed set: alpha (3 seeds, budget 30) and beta (2 seeds, 20)."""
+    alpha = {0: [10, 40, 30], 1: [20, 50, 34], 2: [30, 60, 32]}
+    beta = {0: [5, 15], 1: [7, 11]}
+    for i, s in alpha.items():
+        write_fake_run(root / "alpha" / "hopper-mixed" / f"seed{i}", data,
+                       dict(zip((10, 20, 30), map(float, s))))
+    for i, s in beta.items():
+        write_fake_run(root / "beta" / "hopper-mixed" / f"seed{i}", data,
+                       dict(zip((10, 20), map(float, s))), algo="cql", members=2,
+                       actor=(256, 256, 256))
+    for p in root.rglob(records.CHECKPOINT_DIR):  # results never hold checkpoints
+        shutil.rmtree(p)
+
+
+def test_campaign_table_shows_data_parts_final_best_and_budgets(tmp_path, data_dir) -> None:
+    root = tmp_path / "results"
+    fake_results(root, data_dir / "hopper-mixed.hdf5")
+    runs = results.merge_seed_folders(results.load_runs([str(root)]))
+    assert [(r.row, r.set_name, r.seeds.tolist()) for r in runs] == [
+        ("alpha", "hopper-mixed", [0, 1, 2]), ("beta", "hopper-mixed", [0, 1])]
+    md = results.results_markdown(runs, env_table=False)
+    assert ("### hopper-mixed: `hopper-mixed.hdf5`, `--env=hopper-medium-replay`, "
+            "evaluated in Hopper-v5") in md
+    assert ("**23.0** over 5 episodes; its parts, in storage order: policy `pol` (50 % of "
+            "transitions, 2 episodes) **50.0**; noisy `pol@0.5` (25 % of transitions, 1 "
+            "episodes) **10.0**; random `random` (25 % of transitions, 2 episodes) **2.5**.") in md
+    # final: mean ± std (ddof 0) of 30, 34, 32; best: the step-20 mean of 40, 50, 60.
+    assert "| alpha | mimoq | 32.0 ± 1.6 | 3/3 | 50.0 | 20 | 30 | 2×256 | 10 |" in md
+    assert ("| beta | cql | 13.0 ± 2.0 | 2/2 | 13.0 | 20 | 20 (reduced) | "
+            "critic 2×256, actor 3×256 | 2 |") in md
+    assert "| *data (best part)* | *50.0* |" in md and "| alpha | 32.0 ± 1.6 (n=3) |" in md
+    assert "## Table 2" not in md and "nan" not in md.lower()
+    # Where the data file is not: the stored level, else "not available".
+    (data_dir / "hopper-mixed.hdf5").unlink()
+    assert "**23.0** over 5 episodes" not in results.results_markdown(runs, False)
+    assert "not available" in results.results_markdown(runs, False)
+    tiny_mixed_file(tmp_path / "elsewhere" / "hopper-mixed.hdf5")
+    level = results.data_level(tmp_path / "elsewhere" / "hopper-mixed.hdf5", REF, "feed")
+    results.save_data_level(root, level)
+    assert "**23.0** over 5 episodes" in results.results_markdown(runs, False)
+
+
+def test_campaign_curves_and_corrupt_line_warning(tmp_path, data_dir) -> None:
+    root, out = tmp_path / "results", tmp_path / "docs" / "campaign"
+    fake_results(root, data_dir / "hopper-mixed.hdf5")
+    runs = results.merge_seed_folders(results.load_runs([str(root)]))
+    assert plot.panel_title(runs[0]) == "hopper-mixed.hdf5 (--env=hopper-medium-replay)"
+    assert plot.data_references(runs) == {"set:hopper-mixed": ("data: policy part (pol)", 50.0)}
+    bad = root / "beta" / "hopper-mixed" / "seed1" / records.EVAL_FILE
+    with open(bad, "a") as f:
+        f.write('{"step": 30, "normalized_sc')  # cut short by a kill
+    proc = subprocess.run([sys.executable, "-m", "experiments.plot", str(root),
+                           f"--out={out}"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert f"warning: {bad}:3: skipped a corrupt record" in proc.stderr
+    assert (out / "learning_curves.png").stat().st_size > 10_000
+    md = (out / "results.md").read_text()
+    assert "| beta | cql | 13.0 ± 2.0 | 2/2 |" in md

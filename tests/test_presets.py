@@ -1,0 +1,166 @@
+"""Named presets: the paper's MIMO-Q one word away, the project's variant under its own name,
+the comparators' per-dataset settings as their references publish them, and the README's
+ablation commands building exactly the paper's cells (read from the README itself and run
+through ``experiments.train --dry_run`` in one subprocess)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import shlex
+import subprocess
+import sys
+
+import pytest
+
+from mimoq_jax.config import (DATASET_KINDS, PRESETS, VARIANTS, Config, default_preset,
+                              method_summary, preset_for, preset_names, preset_reason)
+from tests.conftest import REPO
+
+DRIVER = r"""
+import contextlib, io, json, sys
+from absl import flags
+from experiments import cli, config_flags, train
+out = []
+for argv in json.loads(sys.argv[1]):
+    flags.FLAGS.unparse_flags()
+    stdout, stderr, code = io.StringIO(), io.StringIO(), None
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            cli.parse_flags_one_line(["train", *config_flags.accept_no_underscore(
+                argv, config_flags.bool_flag_names(train.CONFIG_FLAGS))])
+            train.main([])
+            code = 0
+        except SystemExit as e:
+            code = e.code
+    out.append({"code": code, "stdout": stdout.getvalue(), "stderr": stderr.getvalue()})
+print("RESULTS" + json.dumps(out))
+"""
+
+
+def dry_runs(cases: list[list[str]]) -> list[dict]:
+    proc = subprocess.run([sys.executable, "-c", DRIVER, json.dumps(cases)], cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+    line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULTS")), None)
+    assert line, proc.stderr[-3000:]
+    return json.loads(line[len("RESULTS"):])
+
+
+def readme_block(title: str) -> str:
+    """The bash block that follows the line starting with ``# <title>`` in the README."""
+    text = (REPO / "README.md").read_text()
+    start = text.index(f"# {title}")
+    return text[start:text.index("```", start)]
+
+
+def train_args(command: str) -> list[str]:
+    """``python -m experiments.train ARGS`` (continuation lines joined) -> ARGS."""
+    words = shlex.split(command.replace("\\\n", " "))
+    i = words.index("experiments.train")
+    return [w for w in words[i + 1:] if not w.startswith("--out")]
+
+
+def test_readme_table5_cells_are_the_papers_four_cells():
+    block = readme_block("Table 5")
+    cells = shlex.split(re.search(r"for cell in (.*?); do", block).group(1))
+    command = re.search(r"do\n(.*?)\ndone", block, re.S).group(1)
+    cases = []
+    for cell in cells:
+        args = [a for w in train_args(command) for a in (cell.split() if w == "$cell" else [w])]
+        cases.append(args + ["--dry_run"])
+    results = dry_runs(cases)
+    seen = set()
+    for cell, res in zip(cells, results):
+        assert res["code"] == 0, res["stderr"]
+        (line,) = res["stdout"].splitlines()
+        run = json.loads(line)
+        cfg = run["config"]
+        assert run["preset"] == "paper" and not cfg["beta_q_scaled"], cell
+        assert cfg["algo"] == "mimoq" and cfg["num_members"] == 10
+        seen.add((cfg["entropy_bonus"], cfg["beta"] > 0))
+        assert ("--noentropy_bonus" in cell) != cfg["entropy_bonus"], cell
+        assert ("--beta=0" in cell) == (cfg["beta"] == 0), cell
+        assert "the paper's form" in run["method"]
+    assert seen == {(True, True), (True, False), (False, True), (False, False)}
+
+
+def test_readme_table4_sweep_runs_the_paper_form_for_each_k():
+    block = readme_block("Table 4")
+    command = block[block.index("python -m experiments.train"):block.index("python -m "
+                                                                           "experiments.plot")]
+    (res,) = dry_runs([train_args(command) + ["--dry_run"]])
+    assert res["code"] == 0, res["stderr"]
+    runs = [json.loads(line) for line in res["stdout"].splitlines()]
+    assert [r["config"]["num_members"] for r in runs] == [2, 5, 10, 15, 20]
+    for r in runs:
+        assert r["config"]["entropy_bonus"] and not r["config"]["beta_q_scaled"]
+        assert r["config"]["beta"] > 0 and r["env"] == "walker2d-medium-expert"
+
+
+def test_dry_run_of_the_default_names_the_variant_and_demo_k_is_mimoq_only():
+    results = dry_runs([["--env=hopper-medium", "--dry_run"], ["--dry_run"],
+                        ["--algo=cql", "--dry_run"], ["--algo=edac", "--dry_run"],
+                        ["--env=hopper-medium", "--algo=edac", "--preset=qscaled",
+                         "--dry_run"]])
+    default, demo, demo_cql, demo_edac, refused = results
+    run = json.loads(default["stdout"])
+    assert run["preset"] == "qscaled" and run["config"]["beta_q_scaled"]
+    assert not run["config"]["entropy_bonus"] and "not the paper's method" in run["method"]
+    assert json.loads(demo["stdout"])["config"]["num_members"] == 5
+    assert json.loads(demo_cql["stdout"])["config"]["num_members"] == 2  # CQL's own 2 critics
+    # the demo data is hopper-medium-replay: EDAC's hopper N = 50
+    assert json.loads(demo_edac["stdout"])["config"]["num_members"] == 50
+    assert json.loads(demo_edac["stdout"])["config"]["hidden_dims"] == [128, 128]
+    assert refused["code"] == 2 and "--preset=qscaled" in refused["stderr"]
+    assert len(refused["stderr"].strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------ the tables themselves
+def test_mimoq_paper_and_variant_presets():
+    assert preset_names("mimoq") == ("paper", "qscaled") and default_preset("mimoq") == "qscaled"
+    assert preset_names("edac") == ("paper",) and default_preset("edac") == "paper"
+    for kind in DATASET_KINDS:
+        paper = dataclasses.replace(Config(), **preset_for("mimoq", kind, preset="paper"))
+        assert paper.entropy_bonus and not paper.beta_q_scaled and paper.num_members == 10
+        assert 0 <= paper.beta <= (1000 if kind == "expert" else 1), kind
+        assert preset_reason("mimoq", kind, preset="paper")
+    assert preset_for("mimoq", "medium", preset="paper")["beta"] == 1.0
+    variant = preset_for("mimoq", "medium")
+    assert variant == preset_for("mimoq", "medium", preset="qscaled")
+    assert variant["beta_q_scaled"] and not variant["entropy_bonus"]
+    with pytest.raises(ValueError, match="no preset 'qscaled'"):
+        preset_for("cql", "medium", preset="qscaled")
+    assert all("reason" in e for v in VARIANTS.values() for t in v.values() for e in t.values())
+
+
+def test_method_summary_names_each_table5_cell_and_the_variant():
+    paper = dataclasses.replace(Config(), **preset_for("mimoq", "medium", preset="paper"))
+    assert "entropy + likelihood" in method_summary(paper)
+    assert "entropy only" in method_summary(dataclasses.replace(paper, beta=0.0))
+    assert "likelihood only" in method_summary(dataclasses.replace(paper, entropy_bonus=False))
+    assert "neither" in method_summary(dataclasses.replace(paper, entropy_bonus=False,
+                                                           beta=0.0))
+    scaled = dataclasses.replace(paper, beta_q_scaled=True)
+    assert "x mean|Q|" in method_summary(scaled) and "not the paper" in method_summary(scaled)
+
+
+@pytest.mark.parametrize("env,kind,n", [
+    ("hopper", "medium", 500), ("hopper", "medium-replay", 200),
+    ("hopper", "medium-expert", 200), ("walker2d", "medium", 20),
+    ("walker2d", "medium-expert", 20), ("halfcheetah", "medium-replay", 10)])
+def test_sac_n_members_as_corl_publishes(env, kind, n):
+    assert preset_for("sac_n", kind, env)["num_members"] == n
+    assert "CORL" in preset_reason("sac_n", kind, env)
+
+
+def test_pbrl_decays_the_ood_weight_only_where_the_authors_do():
+    for kind in ("random", "medium", "medium-replay"):
+        p = preset_for("pbrl", kind)
+        assert (p["pbrl_ood_start"], p["pbrl_ood_mid"], p["pbrl_ood_min"]) == (5.0, 1.0, 0.2)
+    me = preset_for("pbrl", "medium-expert")
+    assert (me["pbrl_ood_start"], me["pbrl_ood_mid"], me["pbrl_ood_min"]) == (5.0, 1.0, 1.0)
+    ex = preset_for("pbrl", "expert")
+    assert ex["pbrl_ood_start"] == ex["pbrl_ood_mid"] == ex["pbrl_ood_min"] == 2.0
+    assert "PBRL" in preset_reason("pbrl", "medium-expert")
+    assert set(PRESETS["pbrl"]) >= set(DATASET_KINDS)
