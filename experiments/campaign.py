@@ -4,6 +4,9 @@
     python -m experiments.campaign --run --max_runs=2 --core=1
     python -m experiments.campaign --run --rows=mimoq,edac --dry_run
     python -m experiments.plot results/campaign --out=docs/campaign   # table and curves
+    python -m experiments.campaign --run --vmapped --seeds=4 --steps=1000000 \
+        --runs_dir=runs/campaign-gpu --results_dir=results/campaign-gpu   # on a GPU
+    python -m experiments.campaign --run --table2        # the paper's Table 2 on D4RL files
 
 Rows, sets, seeds and budgets are ``experiments.campaign_queue.ROWS`` / ``SETS``. A run
 trains in ``runs/campaign/<row>/<set>/seed<i>`` (resumed from its checkpoints when started
@@ -41,10 +44,24 @@ flags.DEFINE_string("data_dir", cq.Layout.data_dir, "folder holding <set>.hdf5")
 flags.DEFINE_string("runs_dir", str(cq.Layout.runs), "folder of the run folders and logs")
 flags.DEFINE_string("results_dir", str(cq.Layout.results), "folder the records are "
                     "published to")
+flags.DEFINE_bool("vmapped", False, "an accelerator: each (row, set) is one process with "
+                  "all its seeds vmapped, not pinned to a core (e.g. with --steps=1000000 "
+                  "--seeds=4 --runs_dir=runs/campaign-gpu --results_dir=results/campaign-gpu)")
+flags.DEFINE_bool("table2", False, "the paper's Table-2 protocol instead of the campaign: "
+                  "MIMO-Q --preset=paper on the 15 D4RL MuJoCo datasets (found by --env in "
+                  "$D4RL_DATASET_DIR or ~/.d4rl/datasets), 4 vmapped seeds, 3M steps; "
+                  "implies --vmapped")
+flags.DEFINE_integer("seeds", 0, "seeds of every row (0: each row's own)")
+flags.DEFINE_integer("steps", 0, "gradient steps of every row (0: each row's own)")
 
 
 def layout() -> cq.Layout:
-    return cq.Layout(Path(FLAGS.runs_dir), Path(FLAGS.results_dir), FLAGS.data_dir)
+    for name in ("seeds", "steps"):
+        if FLAGS[name].value < 0:
+            raise UserError(f"--{name} must be >= 0, got {FLAGS[name].value}")
+    return cq.Layout(Path(FLAGS.runs_dir), Path(FLAGS.results_dir), FLAGS.data_dir,
+                     vmapped=FLAGS.vmapped or FLAGS.table2, seeds=FLAGS.seeds,
+                     steps=FLAGS.steps, table2=FLAGS.table2)
 
 
 def main(argv: list[str]) -> None:
@@ -56,7 +73,7 @@ def main(argv: list[str]) -> None:
         if FLAGS.max_runs < 0:
             raise UserError(f"--max_runs must be >= 0, got {FLAGS.max_runs}")
         where = layout()
-        runs = cq.queue(cq.select_rows(FLAGS.rows))
+        runs = cq.queue(cq.select_rows(FLAGS.rows, where), where)
         states = cq.states(runs, where)
         if FLAGS.list:
             print(cq.list_markdown(states) if FLAGS.markdown else cq.list_text(states))

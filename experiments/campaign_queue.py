@@ -86,6 +86,17 @@ ROWS: tuple[Row, ...] = (
 ROW_BY_NAME = {r.name: r for r in ROWS}
 assert all(s in SETS for r in ROWS for s in r.sets), "a row names an unknown set"
 
+# The paper's Table-2 protocol on D4RL files a user has (found by --env in
+# $D4RL_DATASET_DIR or ~/.d4rl/datasets): MIMO-Q in the paper's form on the 15 MuJoCo
+# datasets, 4 seeds in one process (vmapped on an accelerator), train's defaults for the
+# rest (3M steps, 10 evaluation episodes every 50k, 3 x 256 nets).
+TABLE2_SETS: dict[str, str] = {f"{env}-{kind}": f"{env}-{kind}"
+                               for env in ("halfcheetah", "hopper", "walker2d")
+                               for kind in ("random", "medium", "medium-replay",
+                                            "medium-expert", "expert")}
+TABLE2_ROWS: tuple[Row, ...] = (
+    Row("mimoq_paper", ("--preset=paper",), tuple(TABLE2_SETS), 4, 3_000_000),)
+
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
@@ -94,9 +105,25 @@ class Layout:
     runs: Path = Path("runs/campaign")
     results: Path = Path("results/campaign")
     data_dir: str = "../shared/data"
+    # An accelerator: each (row, set) is ONE process holding all its seeds (vmapped), not
+    # pinned to a core; ``seeds`` / ``steps`` (0: the row's own) override every row's.
+    vmapped: bool = False
+    seeds: int = 0
+    steps: int = 0
+    # The Table-2 protocol: no --dataset, train finds the D4RL file by --env.
+    table2: bool = False
 
     def data_file(self, set_name: str) -> str:
         return f"{self.data_dir.rstrip('/')}/{set_name}.hdf5"
+
+    @property
+    def sets(self) -> dict[str, str]:
+        return TABLE2_SETS if self.table2 else SETS
+
+    def budget(self, row: Row) -> Row:
+        """``row`` with this layout's seeds / steps overrides."""
+        return dataclasses.replace(row, seeds=self.seeds or row.seeds,
+                                   steps=self.steps or row.steps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,63 +132,77 @@ class Run:
 
     row: Row
     set_name: str
-    seed: int
+    seed: int | None  # None: all the row's seeds in one process
+
+    @property
+    def part(self) -> str:
+        return f"seed{self.seed}" if self.seed is not None else f"seeds{self.row.seeds}"
 
     @property
     def key(self) -> str:
-        return f"{self.row.name}/{self.set_name}/seed{self.seed}"
+        return f"{self.row.name}/{self.set_name}/{self.part}"
 
     def folder(self, layout: Layout) -> Path:
-        return layout.runs / self.row.name / self.set_name / f"seed{self.seed}"
+        return layout.runs / self.row.name / self.set_name / self.part
 
     def published(self, layout: Layout) -> Path:
-        return layout.results / self.row.name / self.set_name / f"seed{self.seed}"
+        return layout.results / self.row.name / self.set_name / self.part
 
     def log(self, layout: Layout) -> Path:
-        return layout.runs / "logs" / f"{self.row.name}-{self.set_name}-seed{self.seed}.log"
+        return layout.runs / "logs" / f"{self.row.name}-{self.set_name}-{self.part}.log"
 
     def lock(self, layout: Layout) -> Path:
         """The runner's claim on the run, beside its folder (train refuses a folder holding
         files it did not write)."""
-        return layout.runs / self.row.name / self.set_name / f"seed{self.seed}.campaign-lock"
+        return layout.runs / self.row.name / self.set_name / f"{self.part}.campaign-lock"
 
 
-def select_rows(names: list[str] | None) -> list[Row]:
-    """The rows named (all when none), in queue order; an unknown name is refused."""
-    if not names:
-        return list(ROWS)
-    unknown = [n for n in names if n not in ROW_BY_NAME]
+def select_rows(names: list[str] | None, layout: Layout | None = None) -> list[Row]:
+    """The rows named (all when none), in queue order, with the layout's budget; an unknown
+    name is refused."""
+    layout = layout or Layout()
+    table = TABLE2_ROWS if layout.table2 else ROWS
+    by_name = {r.name: r for r in table}
+    unknown = [n for n in names or () if n not in by_name]
     if unknown:
         raise UserError(f"--rows: unknown row(s) {', '.join(unknown)}; rows: "
-                        f"{', '.join(ROW_BY_NAME)}")
-    return [r for r in ROWS if r.name in names]
+                        f"{', '.join(by_name)}")
+    return [layout.budget(r) for r in table if not names or r.name in names]
 
 
-def queue(rows: list[Row]) -> list[Run]:
+def queue(rows: list[Row], layout: Layout | None = None) -> list[Run]:
     """The runs in the order they are taken: row by row; within a row, seed 0 on every set
-    before seed 1, so each set has a first number early."""
+    before seed 1, so each set has a first number early (one run per set when seeds are
+    vmapped)."""
+    if layout is not None and layout.vmapped:
+        return [Run(row, s, None) for row in rows for s in row.sets]
     return [Run(row, s, i) for row in rows for i in range(row.seeds) for s in row.sets]
 
 
 def train_argv(run: Run, layout: Layout) -> list[str]:
     """The training command, exactly as the runs started by hand spell it (so they
     resume)."""
-    return ["python", "-m", "experiments.train", f"--env={SETS[run.set_name]}",
-            f"--dataset={layout.data_file(run.set_name)}", "--seeds=1", f"--seed={run.seed}",
-            *COMMON_FLAGS, f"--steps={run.row.steps}", *RUN_FLAGS,
-            f"--out={run.folder(layout).as_posix()}", *run.row.flags]
+    data = [] if layout.table2 else [f"--dataset={layout.data_file(run.set_name)}"]
+    seeds = (["--seeds=1", f"--seed={run.seed}"] if run.seed is not None
+             else [f"--seeds={run.row.seeds}", "--seed=0"])
+    sizes = [] if layout.table2 else [*COMMON_FLAGS]
+    intervals = [f"--steps={run.row.steps}"] + ([] if layout.table2 else [*RUN_FLAGS])
+    return ["python", "-m", "experiments.train", f"--env={layout.sets[run.set_name]}",
+            *data, *seeds, *sizes, *intervals, f"--out={run.folder(layout).as_posix()}",
+            *run.row.flags]
 
 
 def shell_line(run: Run, layout: Layout, core: int) -> str:
     """The whole command as one shell line (what ``--dry_run`` prints)."""
-    env = " ".join(f"{k}={v}" for k, v in ENVIRONMENT.items())
-    return (f"{env} taskset -c {core} {shlex.join(train_argv(run, layout))} "
+    pin = "" if layout.vmapped else (
+        " ".join(f"{k}={v}" for k, v in ENVIRONMENT.items()) + f" taskset -c {core} ")
+    return (f"{pin}{shlex.join(train_argv(run, layout))} "
             f">> {shlex.quote(run.log(layout).as_posix())} 2>&1")
 
 
 def check_data(runs: list[Run], layout: Layout) -> None:
     """Refuse, naming it, the first data file a run needs that is not there."""
-    for s in dict.fromkeys(r.set_name for r in runs):
+    for s in dict.fromkeys(r.set_name for r in runs if not layout.table2):
         if not Path(layout.data_file(s)).is_file():
             raise UserError(f"{layout.data_file(s)}: no such data file (--data_dir="
                             f"{layout.data_dir})")
@@ -302,7 +343,8 @@ def list_text(all_states: list[RunState]) -> str:
     lines = [f"{'row':<12} {'set':<17} {'seed':>4}  {'state':<9} note"]
     for x in all_states:
         note = x.note if x.state != RUNNING else f"{x.note}, at step {x.step:,}"
-        lines.append(f"{x.run.row.name:<12} {x.run.set_name:<17} {x.run.seed:>4}  "
+        seed = x.run.seed if x.run.seed is not None else "all"
+        lines.append(f"{x.run.row.name:<12} {x.run.set_name:<17} {seed:>4}  "
                      f"{x.state:<9} {note}".rstrip())
     return "\n".join(lines + [totals(all_states)])
 
@@ -313,12 +355,12 @@ def _cell(mine: list[RunState]) -> str:
     kinds = {x.state for x in mine}
     if len(kinds) == 1:
         return f"{mine[0].state} ×{len(mine)}"
-    return ", ".join(f"s{x.run.seed} {x.state}" for x in mine)
+    return ", ".join(f"s{x.run.seed if x.run.seed is not None else 'all'} {x.state}" for x in mine)
 
 
 def list_markdown(all_states: list[RunState]) -> str:
     """Rows x sets, each cell its seeds' states; then the totals."""
-    sets = [s for s in SETS if any(x.run.set_name == s for x in all_states)]
+    sets = list(dict.fromkeys(x.run.set_name for x in all_states))
     rows = list(dict.fromkeys(x.run.row for x in all_states))
     lines = ["| row | flags | steps | " + " | ".join(sets) + " |",
              "| --- | --- | ---: |" + " --- |" * len(sets)]
@@ -406,18 +448,20 @@ Launch = Callable[[Run, Layout, int], int]
 def launch_train(run: Run, layout: Layout, core: int) -> int:
     """Train the run in a child process; its exit status. A stop (Ctrl-C, SIGTERM as a
     KeyboardInterrupt) is passed on as SIGTERM, which makes train checkpoint and exit."""
-    if shutil.which("taskset") is None:
+    if not layout.vmapped and shutil.which("taskset") is None:
         raise UserError("taskset: not found (util-linux); the campaign pins each run to "
-                        "one core")
+                        "one core (--vmapped runs unpinned)")
     log = run.log(layout)
     log.parent.mkdir(parents=True, exist_ok=True)
-    argv = ["taskset", "-c", str(core), sys.executable, *train_argv(run, layout)[1:]]
+    pin = [] if layout.vmapped else ["taskset", "-c", str(core)]
+    argv = [*pin, sys.executable, *train_argv(run, layout)[1:]]
     with open(log, "a") as f:
         f.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} campaign: "
                 f"{shell_line(run, layout, core)}\n")
         f.flush()
         child = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT,
-                                 env={**os.environ, **ENVIRONMENT})
+                                 env={**os.environ,
+                                      **({} if layout.vmapped else ENVIRONMENT)})
         try:
             return child.wait()
         except KeyboardInterrupt:

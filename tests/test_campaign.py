@@ -351,3 +351,23 @@ def test_campaign_curves_and_corrupt_line_warning(tmp_path, data_dir) -> None:
     assert (out / "learning_curves.png").stat().st_size > 10_000
     md = (out / "results.md").read_text()
     assert "| beta | cql | 13.0 ± 2.0 | 2/2 |" in md
+
+
+def test_vmapped_and_table2_layouts_hold_all_seeds_in_one_unpinned_process() -> None:
+    gpu = cq.Layout(Path("runs/g"), Path("results/g"), vmapped=True, seeds=4, steps=1_000_000)
+    runs = cq.queue(cq.select_rows(["mimoq", "cql"], gpu), gpu)
+    assert len(runs) == 6 + 2 and {r.seed for r in runs} == {None}
+    argv = cq.train_argv(runs[0], gpu)
+    assert "--seeds=4" in argv and "--steps=1000000" in argv
+    assert argv[-1] == "--out=runs/g/mimoq/hopper-trpo/seeds4"
+    assert "taskset" not in cq.shell_line(runs[0], gpu, core=1)
+    assert "XLA_FLAGS" not in cq.shell_line(runs[0], gpu, core=1)
+    table2 = cq.Layout(Path("runs/t"), Path("results/t"), vmapped=True, table2=True)
+    runs = cq.queue(cq.select_rows(None, table2), table2)
+    assert len(runs) == 15 and all(r.row.steps == 3_000_000 and r.row.seeds == 4 for r in runs)
+    argv = cq.train_argv(runs[0], table2)
+    assert "--preset=paper" in argv and not any(a.startswith("--dataset") for a in argv)
+    assert not any(a.startswith("--hidden") for a in argv)  # the paper's 3 x 256 defaults
+    cq.check_data(runs, table2)  # D4RL files are found by train, not by the queue
+    with pytest.raises(Exception, match="unknown row"):
+        cq.select_rows(["bc"], table2)
