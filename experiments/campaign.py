@@ -39,6 +39,8 @@ flags.DEFINE_bool("run", False, "train the next runs that are not done, one at a
 flags.DEFINE_bool("dry_run", False, "print the commands --run would execute, run nothing")
 flags.DEFINE_integer("max_runs", 0, "with --run: stop after this many trainings (0: all)")
 flags.DEFINE_list("rows", None, f"rows to take, default all: {', '.join(cq.ROW_BY_NAME)}")
+flags.DEFINE_list("sets", None, "sets to take, default each row's own (e.g. the mixed "
+                  "sets first: --sets=hopper-mixed,walker2d-mixed)")
 flags.DEFINE_integer("core", 1, "CPU core the runs are pinned to (taskset -c)")
 flags.DEFINE_string("data_dir", cq.Layout.data_dir, "folder holding <set>.hdf5")
 flags.DEFINE_string("runs_dir", str(cq.Layout.runs), "folder of the run folders and logs")
@@ -74,6 +76,12 @@ def main(argv: list[str]) -> None:
             raise UserError(f"--max_runs must be >= 0, got {FLAGS.max_runs}")
         where = layout()
         runs = cq.queue(cq.select_rows(FLAGS.rows, where), where)
+        if FLAGS.sets:
+            unknown = sorted(set(FLAGS.sets) - set(where.sets))
+            if unknown:
+                raise UserError(f"--sets: unknown set(s) {', '.join(unknown)}; sets: "
+                                f"{', '.join(where.sets)}")
+            runs = [r for r in runs if r.set_name in FLAGS.sets]
         states = cq.states(runs, where)
         if FLAGS.list:
             print(cq.list_markdown(states) if FLAGS.markdown else cq.list_text(states))
