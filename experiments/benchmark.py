@@ -96,7 +96,7 @@ def positive_ints(name: str, values: list[str] | None) -> tuple[int, ...] | None
 
 def settings_from_flags():
     """Flags over the quick / full defaults."""
-    from mimoq_jax.benchmarking import resolve
+    from experiments.benchmarking import resolve
     overrides = {name: getattr(FLAGS, name) for name in PASSED}
     for name in INT_LISTS:
         overrides[name] = positive_ints(name, getattr(FLAGS, name))
@@ -157,9 +157,9 @@ def main(argv: Sequence[str]) -> None:
             raise UserError(f"unexpected arguments {' '.join(argv[1:])}; every setting is "
                             "a --flag (--helpfull lists them)")
         from experiments.cli import check_output_file
-        from mimoq_jax.benchmarking import run
-        from mimoq_jax.benchmarking.plot import write_plot
-        from mimoq_jax.benchmarking.report import format_report, to_jsonable
+        from experiments.benchmarking import run
+        from experiments.benchmarking.plot import write_plot
+        from experiments.benchmarking.report import format_report, to_jsonable
         from mimoq_jax.strict_json import dumps
         settings = settings_from_flags()
         for name in ("json", "plot"):  # refused before the (long) measurements

@@ -406,7 +406,7 @@ def publish(run: Run, layout: Layout) -> Path:
 def store_data_level(published: Path, layout: Layout) -> Path | None:
     """Keep the data's own level beside the records, for tables made where the data is
     not (a fresh clone has no ../shared/data)."""
-    from mimoq_jax import results
+    from experiments import results
     folder_level = results.run_data_level(published)
     if folder_level is None:
         return None

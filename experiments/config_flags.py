@@ -24,7 +24,6 @@ FLAG_NAMES = {"num_members": "K", "hidden_dims": "hidden",
 
 HELP = {
     "algo": "algorithm (see mimoq_jax.algorithms)",
-    "critic": "MIMO rank-one critic or naive ensemble of K dense nets (SAC-N)",
     "num_members": "ensemble members K",
     "batching": "members see the whole batch (tile) or K sub-batches (split)",
     "hidden_dims": "critic hidden sizes",
@@ -103,10 +102,9 @@ def given(values: flags.FlagValues, name: str) -> bool:
 
 
 def config_from_flags(values: flags.FlagValues, names: dict[str, str],
-                      *layers: dict[str, Any], **extra: Any) -> Config:
+                      *layers: dict[str, Any]) -> Config:
     """A validated ``Config``: flags the user gave, over ``layers`` (later ones win: the
-    preset, then a program's own), over the fields' defaults. ``extra`` goes to
-    ``Config`` as is (e.g. the legacy ``critic=`` spelling)."""
+    preset, then a program's own), over the fields' defaults."""
     hints = typing.get_type_hints(Config)
     kwargs: dict[str, Any] = {}
     for field, name in names.items():
@@ -118,7 +116,7 @@ def config_from_flags(values: flags.FlagValues, names: dict[str, str],
             value = parse_ints(name, value)
         kwargs[field] = value
     try:
-        cfg = Config(**kwargs, **extra)
+        cfg = Config(**kwargs)
         cfg.validate()
     except (ValueError, TypeError) as e:
         raise UserError(str(e)) from None

@@ -19,7 +19,7 @@ one run per row and set, seeds ``i``. Writes into ``--out`` (default: the first 
   steps, from the training records;
 * ``results.md``: Table-2-style results with algorithms side by side (campaign runs: per
   set, beside the data's own level), then every run with its diverged seeds and
-  diagnostics (``mimoq_jax.results``).
+  diagnostics (``experiments.results``).
 
 A record line that cannot be read (cut short by a kill, corrupted) is skipped with a
 warning naming its file and line.
@@ -37,10 +37,10 @@ from absl import app, flags
 
 from experiments.cli import (check_output_file, parse_flags_one_line, quiet_library_logs,
                              run_reporting)
+from experiments.results import (Run, load_runs, mean_std_over_seeds, merge_seed_folders,
+                                 order_key, results_markdown, run_config, run_data_level)
 from mimoq_jax import records
 from mimoq_jax.errors import UserError
-from mimoq_jax.results import (Run, load_runs, mean_std_over_seeds, merge_seed_folders,
-                               order_key, results_markdown, run_config, run_data_level)
 
 FLAGS = flags.FLAGS
 

@@ -47,7 +47,7 @@ def plot(path: Path, x_test, preds, x_train, y_train, stats: dict, title: str) -
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from mimoq_jax.regression import TRAIN_RANGE, true_function
+    from experiments.regression_toy import TRAIN_RANGE, true_function
 
     mean, std = preds.mean(axis=0), preds.std(axis=0)
     fig, (ax, ax_s) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True,
@@ -108,7 +108,7 @@ def fit_and_report() -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from mimoq_jax import regression
+    from experiments import regression_toy as regression
 
     t0 = time.perf_counter()
     model = regression.RegressionMIMO(hidden, FLAGS.K)

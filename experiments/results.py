@@ -169,8 +169,7 @@ def _folder_facts(folder: Path) -> tuple[str, str, str]:
         return "unknown", "unknown", "unknown"
     ident = cfg.get("identity", {}) if isinstance(cfg.get("identity"), dict) else {}
     config = ident.get("config") or cfg.get("config") or {}
-    algo = cfg.get("algo") or config.get("algo") or (
-        {"mimo": "mimoq", "ensemble": "sac_n"}.get(config.get("critic"), "unknown"))
+    algo = cfg.get("algo") or config.get("algo") or "unknown"
     source = cfg.get("source") or ident.get("source") or "unknown"
     return str(cfg.get("env") or ident.get("env") or "unknown"), str(algo), str(source)
 
@@ -372,11 +371,12 @@ def _score(rec: dict) -> float:
 
 def load_folder(folder: Path, label: str) -> list[Run]:
     """Every sweep point recorded in ``folder``, in order of first appearance."""
-    evals = records.read_jsonl(folder / records.EVAL_FILE)
+    # Every process's files of a multi-process run, merged (one file otherwise).
+    evals = records.read_run_records(folder, records.EVAL_FILE)
     if not evals:
         raise UserError(f"{folder}: {records.EVAL_FILE} holds no evaluation records")
     env_name, algo, source = _folder_facts(folder)
-    train = records.group_by(records.read_jsonl(folder / records.TRAIN_FILE), "run")
+    train = records.group_by(records.read_run_records(folder, records.TRAIN_FILE), "run")
     runs = []
     for name, recs in records.group_by(evals, "run").items():
         name = str(name or "default")

@@ -12,10 +12,13 @@ side by side; ``--sweep_K`` runs one K after another in ``<out>/K<k>``. A run fo
 ``config.json``, ``metrics.jsonl`` (evaluations), ``train.jsonl`` (one record per agent
 every ``--record_every`` steps), ``summary.json`` and checkpoints; the same command resumes
 it, and a second process given the same folder is refused while the first runs.
+``--distributed`` runs one command over many processes and hosts, each training its own
+block of the agents (``mimoq_jax.distributed``; README, "Many machines").
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import signal
 import sys
@@ -59,13 +62,11 @@ def load_dataset(spec):
 
 # ------------------------------------------------------------------ the agent: Config
 CONFIG_FLAGS = config_flags.define_config_flags()
-flags.DEFINE_enum("critic", None, ["mimo", "ensemble"], "old spelling: --critic=ensemble "
-                  "is --algo=sac_n, --critic=mimo is --algo=mimoq")
 
 
 def _sweepable_everywhere() -> list[str]:
-    from mimoq_jax.algorithms import AGENTS
-    return sorted({n for cls in AGENTS.values() for n in cls.sweepable()})
+    from mimoq_jax.algorithms import ALGORITHMS, sweepable
+    return sorted({n for algo in ALGORITHMS for n in sweepable(algo)})
 
 
 for _name in _sweepable_everywhere():
@@ -99,6 +100,16 @@ flags.DEFINE_bool("resume", True, "continue from the newest good checkpoint in -
 flags.DEFINE_float("q_divergence", None, "|Q| above which an agent counts as diverged; "
                    "default 1e6 * max|r| / (1 - gamma)")
 
+# ------------------------------------------------------------------ many processes
+flags.DEFINE_bool("distributed", False, "one run over many processes and hosts "
+                  "(jax.distributed): each process trains its own block of the agents")
+flags.DEFINE_string("coordinator", None, "with --distributed: process 0's HOST:PORT "
+                    "(default: from the SLURM or Open MPI environment)")
+flags.DEFINE_integer("num_processes", None, "with --distributed: how many processes")
+flags.DEFINE_integer("process_id", None, "with --distributed: this process's index, 0..N-1")
+flags.DEFINE_integer("heartbeat_seconds", 30, "with --distributed: a process silent this "
+                     "long counts as dead, and the others end naming it")
+
 # The demo: a K = 5, 2 x 128 agent on the shipped sample; these replace the defaults (a
 # flag given still wins). Measured time and score: BUILD_NOTES.
 DEMO = {"steps": 15_000, "eval_every": 2_500, "eval_episodes": 5, "checkpoint_every": 5_000}
@@ -118,36 +129,30 @@ def run_setting(name: str):
     return FLAGS[name].value
 
 
-def algo() -> str:
-    if FLAGS["algo"].present or FLAGS.critic is None:
-        return FLAGS.algo
-    return "sac_n" if FLAGS.critic == "ensemble" else "mimoq"
-
-
 def build_configs(spec) -> list:
     """One Config per ``--sweep_K`` value (one when not sweeping K)."""
     from mimoq_jax.config import LR_DECAY_ALGOS, method_preset, preset_for, preset_names
     from mimoq_jax.errors import UserError
     if FLAGS.sweep_K and FLAGS["K"].present:
         raise UserError("--K and --sweep_K: give one (--sweep_K runs each K in turn)")
-    if FLAGS.preset and FLAGS.preset not in preset_names(algo()):
-        raise UserError(f"--preset={FLAGS.preset}: --algo={algo()} has "
-                        f"{', '.join(preset_names(algo()))}")
+    if FLAGS.preset and FLAGS.preset not in preset_names(FLAGS.algo):
+        raise UserError(f"--preset={FLAGS.preset}: --algo={FLAGS.algo} has "
+                        f"{', '.join(preset_names(FLAGS.algo))}")
     try:
-        preset = preset_for(algo(), spec.dataset, spec.env, FLAGS.preset)
+        preset = preset_for(FLAGS.algo, spec.dataset, spec.env, FLAGS.preset)
     except ValueError:  # a dataset kind with no preset (e.g. Minari's "simple")
-        preset = method_preset(algo(), FLAGS.preset)
-    demo = {**DEMO_CONFIG, **(DEMO_MIMOQ if algo() == "mimoq" else {})} if is_demo() else {}
+        preset = method_preset(FLAGS.algo, FLAGS.preset)
+    demo = {**DEMO_CONFIG, **(DEMO_MIMOQ if FLAGS.algo == "mimoq" else {})} if is_demo() else {}
     # A learning-rate schedule over the run (IQL's actor) spans this run's --steps, unless
     # --lr_decay_steps is given.
-    horizon = {"lr_decay_steps": run_setting("steps")} if algo() in LR_DECAY_ALGOS else {}
-    layers = [preset, demo, horizon, {"algo": algo()}]
+    horizon = {"lr_decay_steps": run_setting("steps")} if FLAGS.algo in LR_DECAY_ALGOS else {}
+    layers = [preset, demo, horizon]
     ks = config_flags.parse_ints("sweep_K", FLAGS.sweep_K) if FLAGS.sweep_K else [None]
     return [config_flags.config_from_flags(
         FLAGS, CONFIG_FLAGS, *layers, *([{"num_members": k}] if k else [])) for k in ks]
 
 
-def sweep_grid(agent_cls) -> list[dict[str, float]]:
+def sweep_grid(own: tuple[str, ...]) -> list[dict[str, float]]:
     """The vmapped sweep values: one dict per grid point (``[{}]`` when not sweeping)."""
     from mimoq_jax.errors import UserError
     axes = {}
@@ -155,9 +160,9 @@ def sweep_grid(agent_cls) -> list[dict[str, float]]:
         values = FLAGS[f"sweep_{name}"].value
         if not values:
             continue
-        if name not in agent_cls.sweepable():
-            raise UserError(f"--sweep_{name}: --algo={algo()} has no {name} to sweep; "
-                            f"sweepable: {', '.join(agent_cls.sweepable())}")
+        if name not in own:
+            raise UserError(f"--sweep_{name}: --algo={FLAGS.algo} has no {name} to sweep; "
+                            f"sweepable: {', '.join(own)}")
         axes[name] = config_flags.parse_floats(f"sweep_{name}", values)
     return [dict(zip(axes, combo)) for combo in itertools.product(*axes.values())]
 
@@ -200,6 +205,25 @@ def print_dry_run(configs, grid, opts, spec) -> None:
               flush=True)
 
 
+def join_processes(exits: contextlib.ExitStack):
+    """This process's part of the run: with ``--distributed`` it joins the others through
+    ``jax.distributed`` (and ``exits`` leaves them in order when the program ends);
+    otherwise the one process that runs every agent."""
+    from mimoq_jax import distributed
+    from mimoq_jax.errors import UserError
+    given = [FLAGS[n].value is not None for n in ("coordinator", "num_processes", "process_id")]
+    if not FLAGS.distributed:
+        if any(given):
+            raise UserError("--coordinator, --num_processes and --process_id need --distributed")
+        return distributed.ONE
+    if any(given) and not all(given):
+        raise UserError("--distributed: give all of --coordinator=HOST:PORT, --num_processes "
+                        "and --process_id, or none of them (under SLURM or Open MPI)")
+    group = distributed.initialize(FLAGS.coordinator, FLAGS.num_processes, FLAGS.process_id,
+                                   FLAGS.heartbeat_seconds)
+    return exits.enter_context(distributed.joined(group))
+
+
 def main(argv):
     del argv
     quiet_library_logs()
@@ -211,23 +235,26 @@ def main(argv):
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stop.request(signal.Signals(signum).name))
     current: dict[str, Path | None] = {"out": Path(FLAGS.out) if FLAGS.out else None}
+    exits = contextlib.ExitStack()  # --distributed: how this process leaves the others
 
     def body() -> None:
         from experiments import train_report
-        from mimoq_jax.algorithms import agent_class, make_agent
+        from mimoq_jax.algorithms import make_agent, sweepable
         from mimoq_jax.run import RunFolder, default_folder
         from mimoq_jax.training import notice_if_slow, train
         # Everything that can be refused is checked before any data is read or file written.
         opts, spec = loop_options(), env_spec()
         configs = [c for c in build_configs(spec)]
-        grid = sweep_grid(agent_class(configs[0].algo))
+        grid = sweep_grid(sweepable(configs[0].algo))
         if FLAGS.dry_run:
             print_dry_run(configs, grid, opts, spec)
             return
+        procs = join_processes(exits)
         if FLAGS.out:
-            RunFolder(FLAGS.out).check_usable()
-        reporter = train_report.PrintReporter(demo=is_demo(), paper_command=PAPER_COMMAND,
-                                              tensorboard=FLAGS.tensorboard)
+            RunFolder(FLAGS.out, process=procs.index).check_usable()
+        reporter = (train_report.PrintReporter(demo=is_demo(), paper_command=PAPER_COMMAND,
+                                               tensorboard=FLAGS.tensorboard) if procs.leader
+                    else train_report.FollowerReporter(procs.index, FLAGS.tensorboard))
         reporter.start(opts)
         with notice_if_slow(reporter.message, "reading the data ...", opts.notice_seconds):
             dataset = load_dataset(spec)
@@ -235,21 +262,25 @@ def main(argv):
         outs = [base_out / f"K{cfg.num_members}" if FLAGS.sweep_K else base_out
                 for cfg in configs]
         for out in outs:  # refused before the first trains, not after
-            RunFolder(out).check_usable()
+            RunFolder(out, process=procs.index).check_usable()
         flag_values = flags_used(opts)
         for cfg, out in zip(configs, outs):
             current["out"] = out
             agent = make_agent(cfg, dataset.spec.obs_dim, dataset.spec.act_dim, dataset.data)
             reporter.describe(cfg, grid, opts, dataset, out)
-            summary = train(agent, dataset, grid, opts, RunFolder(out), reporter, stop,
-                            flag_values)
+            summary = train(agent, dataset, grid, opts, RunFolder(out, process=procs.index),
+                            reporter, stop, flag_values, processes=procs)
             reporter.final(summary, dataset, out)
 
     def interrupted(e: KeyboardInterrupt) -> str:
         from experiments.train_report import interrupted_message
         return interrupted_message(e, current["out"])
 
-    run_reporting(body, verbosity=FLAGS.verbosity, hard_exit_on_interrupt=True,
+    def in_processes() -> None:
+        with exits:
+            body()
+
+    run_reporting(in_processes, verbosity=FLAGS.verbosity, hard_exit_on_interrupt=True,
                   interrupted=interrupted)
 
 

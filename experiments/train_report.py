@@ -181,6 +181,36 @@ class PrintReporter(Reporter):
             _err(f"warning: no learning curve: {e}")
 
 
+class FollowerReporter(PrintReporter):
+    """Process ``index`` > 0 of a multi-process run: its own notices and warnings, each
+    line naming the process, and its agents' TensorBoard scalars (one folder per agent,
+    so processes never share a file); process 0 prints the run's description, status
+    lines and final table."""
+
+    def __init__(self, index: int, tensorboard: bool = False):
+        super().__init__(demo=False, paper_command="", tensorboard=tensorboard)
+        self.prefix = f"process {index}: "
+
+    def start(self, opts) -> None:
+        pass
+
+    def describe(self, cfg, grid, opts, dataset, out: Path) -> None:
+        if self.tensorboard:
+            if self.writer is not None:
+                self.writer.close()
+            self.writer = TensorBoardWriter(out)
+
+    def message(self, text: str) -> None:
+        _err(self.prefix + text)
+
+    def status(self, s: Status) -> None:
+        pass
+
+    def final(self, summary: dict, dataset, out: Path) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
 def demo_reference_scores(dataset) -> tuple[float, float]:
     """(normalised return of the demo data's episodes, of its behaviour policy), from the
     file's attributes (NaN when absent)."""

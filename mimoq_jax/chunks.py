@@ -1,10 +1,10 @@
-"""Training in chunks whose length is chosen by time, with few compilations.
+"""Training in chunks: one pure, jittable function of the updates, sized by time.
 
-A chunk is one jitted call of ``max_steps`` scan iterations of which the first
-``n_active`` (a traced scalar, ``<= max_steps``) run ``agent.update_n(state, data, 1)``
-and the rest skip. So one executable serves every chunk length up to its size -- the
-loop can cut a chunk at any evaluation or checkpoint step without compiling a new size
--- and a size is picked by measured time from a few powers of two.
+A chunk (``masked_update_n``) is ``size`` scan iterations of which the first ``n_active``
+(a traced scalar, ``<= size``) sample a batch and run ``agent.update`` and the rest skip.
+So one executable serves every chunk length up to its size -- the loop can cut a chunk at
+any evaluation or checkpoint step without compiling a new size -- and ``ChunkSizer``
+picks a size by measured time from a few powers of two.
 
 The skip is a ``lax.cond`` on an unbatched predicate, so it stays a real branch under
 ``vmap`` too, and the per-step numbers do not depend on how steps are cut into chunks
@@ -16,39 +16,47 @@ records do not depend on the cut either.
 from __future__ import annotations
 
 import atexit
+import functools
+import operator
 import threading
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from mimoq_jax.agent import Metrics, skip_of
+from mimoq_jax.data.replay import sample_batch
 
 # Chunk sizes the loop may compile: powers of two. The first is the probe.
 PROBE_STEPS = 256
 CHUNK_SIZES = tuple(2 ** k for k in range(4, 17))
 
 
-class MaskedChunks:
-    """Stands in for an agent where ``seeds.SeedRunner`` expects one: its ``update_n``
-    takes ``(data, n_active)`` as the data, runs ``n_active <= num_steps`` updates and
-    returns every step's metrics ``(num_steps, ...)`` (zeros past ``n_active``).
-    Everything else is the wrapped agent's."""
+def masked_update_n(agent: Any, state: Any, data: dict, n_active: jax.Array | int,
+                    size: int) -> tuple[Any, Metrics]:
+    """The first ``n_active`` of ``size`` updates, each on ``agent.config.batch_size`` rows
+    sampled on device from ``data`` (a dict of device arrays with the batch keys, possibly
+    ``replay.FILLED_KEY``) with a key split off ``state.key``.
 
-    def __init__(self, agent: Any):
-        self.agent = agent
+    Returns the state and every step's metrics ``(size, ...)`` (zeros past ``n_active``),
+    with ``nonfinite``: 1.0 on a step where one of ``agent.FINITE`` is not finite. A
+    Python int ``n_active == size`` (every step runs: collection's chunks) leaves the
+    skip branch out.
+    """
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.agent, name)
+    def one(s):
+        key, sample_key = jax.random.split(s.key)
+        batch = sample_batch(sample_key, data, agent.config.batch_size)
+        s, info = agent.update(s.replace(key=key), batch)
+        broken = functools.reduce(operator.or_, [~jnp.isfinite(info[n]) for n in agent.FINITE])
+        return s, {**info, "nonfinite": broken.astype(jnp.float32)}
 
-    def update_n(self, state, data_and_count, num_steps: int):
-        data, n_active = data_and_count
-        one = lambda s: self.agent.update_n(s, data, 1)
-        shapes = jax.eval_shape(one, state)[1]
-        skip = lambda s: (s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
-
-        def body(s, i):
-            return jax.lax.cond(i < n_active, one, skip, s)
-
-        return jax.lax.scan(body, state, jnp.arange(num_steps))
+    if isinstance(n_active, int) and n_active == size:
+        return jax.lax.scan(lambda s, _: one(s), state, None, length=size)
+    skip = skip_of(one)
+    return jax.lax.scan(lambda s, i: jax.lax.cond(i < n_active, one, skip, s), state,
+                        jnp.arange(size))
 
 
 def choose_chunk_size(seconds_per_step: float, target_seconds: float,
@@ -77,6 +85,49 @@ def next_chunk_length(step: int, total: int, size: int, every: tuple[int, ...]) 
         if interval > 0:
             end = min(end, (step // interval + 1) * interval)
     return end - step
+
+
+class ChunkSizer:
+    """Picks the chunk size: a probe size first; once a full chunk that did not compile
+    has been timed, a smaller power of two if the probe takes much longer than
+    ``target_seconds`` (a signal waits for at most a chunk), or a larger one if it is so
+    short that dispatch dominates and enough steps remain to repay one more compilation.
+    ``fixed`` (> 0): that size, always. ``say`` hears of each compilation."""
+
+    def __init__(self, fixed: int, target_seconds: float, cap: int,
+                 say: Callable[[str], None], rows: int):
+        # No chunk is longer than ``cap``: the loop cuts them at shorter intervals.
+        self.sizes = tuple(s for s in CHUNK_SIZES if s <= cap)
+        self.size = fixed or min(PROBE_STEPS, cap)
+        self.target, self.say, self.rows = target_seconds, say, rows
+        self.compiled: set[int] = set()
+        self.settled = fixed > 0
+        self.just_compiled = False
+        self.seconds_per_step = float("nan")
+
+    @property
+    def rate(self) -> float | None:
+        """Updates per second of the last timed chunk (None before one)."""
+        return None if np.isnan(self.seconds_per_step) else 1.0 / self.seconds_per_step
+
+    def measured(self, size: int, n: int, seconds: float, remaining: int) -> None:
+        self.just_compiled = size not in self.compiled
+        if self.just_compiled:
+            self.compiled.add(size)
+            self.say(f"compiled a {size}-step chunk for {self.rows} agent(s) "
+                     f"(with its first {n} steps) in {seconds:.1f} s")
+            return
+        if n < size // 2 and not np.isnan(self.seconds_per_step):
+            return  # a short chunk (cut at a boundary) times dispatch more than updates
+        self.seconds_per_step = seconds / n
+        if self.settled or n < size // 2:
+            return
+        self.settled = True
+        best = choose_chunk_size(self.seconds_per_step, self.target, self.sizes)
+        chunk_seconds = size * self.seconds_per_step
+        if chunk_seconds > 2 * self.target or (
+                chunk_seconds < self.target / 8 and remaining >= 8 * best):
+            self.size = best
 
 
 class StopRequest:

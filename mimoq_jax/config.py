@@ -32,13 +32,10 @@ class Config:
     ``mimoq_jax.algorithms``) can also be swept by vmapping (they become leaves of the
     train state).
 
-    ``critic`` ("mimo" or "ensemble") follows from ``algo``: MIMO-Q uses the rank-one MIMO
-    critic, every other algorithm a naive ensemble. ``Config(critic="ensemble")`` is still
-    accepted as the old spelling of ``algo="sac_n"``.
+    The critic follows from ``algo`` (``critic_of``): MIMO-Q uses the rank-one MIMO critic,
+    every other algorithm a naive ensemble.
     """
 
-    # Legacy spelling only (init-only, not a field): read ``config.critic``, the property.
-    critic: dataclasses.InitVar[CriticKind | None] = None
     algo: Algo = "mimoq"
     num_members: int = 10  # K (N of SAC-N / EDAC, number of Q-functions of CQL / PBRL)
     batching: Batching = "tile"
@@ -94,22 +91,6 @@ class Config:
     iql_max_weight: float = 100.0  # advantage weights clipped at this
     lr_decay_steps: int = 1_000_000  # cosine decay of IQL's actor lr over this many steps
 
-    def __post_init__(self, critic: CriticKind | None) -> None:
-        # dataclasses.replace hands back the derived value it read from the old config:
-        # that one says nothing, only an explicit critic= does.
-        if critic is None or isinstance(critic, _DerivedCritic):
-            return
-        if critic not in ("mimo", "ensemble"):
-            raise ValueError(f"critic must be 'mimo' or 'ensemble', got {critic!r}")
-        # The old spelling: critic="ensemble" was SAC-N with this agent, "mimo" MIMO-Q.
-        if critic == "ensemble" and self.algo == "mimoq":
-            object.__setattr__(self, "algo", "sac_n")
-        elif critic == "mimo" and self.algo == "sac_n":
-            object.__setattr__(self, "algo", "mimoq")
-        elif critic != critic_of(self.algo):
-            raise ValueError(f"critic={critic!r} contradicts algo={self.algo!r}, whose critic "
-                             f"is {critic_of(self.algo)!r} (set algo only)")
-
     def validate(self) -> None:
         """Refuse settings that cannot run, with a message naming the field."""
         if self.algo not in ALGORITHMS:
@@ -132,7 +113,7 @@ class Config:
             raise ValueError(
                 f"batching='split' needs batch_size divisible by K: "
                 f"{self.batch_size} % {self.num_members} != 0")
-        if self.batching == "split" and self.critic == "ensemble":
+        if self.batching == "split" and critic_of(self.algo) == "ensemble":
             raise ValueError(f"batching='split' is defined for the MIMO critic (algo='mimoq') "
                              f"only, not algo={self.algo!r}")
         if self.algo in ("edac", "pbrl") and self.num_members < 2:
@@ -167,19 +148,10 @@ class Config:
             raise ValueError(f"hidden_dims must be positive sizes, got {self.hidden_dims}")
 
 
-class _DerivedCritic(str):
-    """A ``critic`` value read from a config (equal to the plain string)."""
-
-
 def critic_of(algo: str) -> CriticKind:
     """The critic an algorithm uses: the rank-one MIMO critic for MIMO-Q, else an ensemble."""
     return "mimo" if algo == "mimoq" else "ensemble"
 
-
-# ``config.critic`` is derived, never stored: a property set after the dataclass is built
-# (the class attribute of the same name is the InitVar's default until then).
-Config.critic = property(lambda self: _DerivedCritic(critic_of(self.algo)),
-                         doc="'mimo' for algo='mimoq', 'ensemble' for every other algo")
 
 DATASET_KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 

@@ -91,6 +91,7 @@ class Evaluator:
         policy: Callable[[np.ndarray], Any],
         seed: int,
         active: np.ndarray | None = None,
+        first_seed: int = 0,
     ) -> EvalResult:
         """Evaluates ``policy`` on all S*E episodes in lockstep.
 
@@ -103,6 +104,9 @@ class Evaluator:
             ``episode_seed(seed, s, e)``.
           active: optional bool (S,) mask. Inactive seeds are neither reset nor
             stepped and get NaN returns.
+          first_seed: the index of seed row 0 in the whole run (a process evaluating
+            its own block of a multi-process run): env (s, e) is reset with
+            ``episode_seed(seed, first_seed + s, e)``, as in a one-process run.
 
         Returns:
           EvalResult with (S, E) returns and lengths.
@@ -125,7 +129,7 @@ class Evaluator:
         stepper.obs[:] = 0.0
         stepper.episode_return[:] = 0.0
         which = [s * E + e for s in range(S) if active[s] for e in range(E)]
-        stepper.reset([episode_seed(seed, i // E, i % E) for i in which], which)
+        stepper.reset([episode_seed(seed, first_seed + i // E, i % E) for i in which], which)
         running = np.repeat(active, E).reshape(S, E)
 
         while running.any():

@@ -223,7 +223,7 @@ def action_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array,
 
 
 def make_critic(kind: str, hidden_dims: Sequence[int], num_members: int) -> nn.Module:
-    """The critic named by ``Config.critic``: ``mimo`` or ``ensemble``."""
+    """The critic named by ``config.critic_of(algo)``: ``mimo`` or ``ensemble``."""
     if kind == "mimo":
         return MIMOCritic(tuple(hidden_dims), num_members)
     if kind == "ensemble":

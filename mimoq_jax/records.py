@@ -21,6 +21,11 @@ Files of a run folder:
 * ``lock``: held (``flock``) by the process that runs in the folder; it names that
   process (``mimoq_jax.run.FolderLock``).
 
+A run of N processes (``mimoq_jax.distributed``) writes each process's records to its
+own files: process 0's are the names above, process i's ``metrics.p<i>.jsonl`` and
+``train.p<i>.jsonl`` (``part_file``); ``read_run_records`` merges them into the order a
+one-process run writes (by step, then row).
+
 Every file is strict JSON: a missing or non-finite number is ``null``
 (``mimoq_jax.strict_json``); a reader takes ``null`` as NaN.
 """
@@ -30,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import warnings
 from pathlib import Path
 from typing import Any, Iterable
@@ -74,6 +80,35 @@ def jsonable(value: Any) -> Any:
     return float(arr) if arr.ndim == 0 else arr.astype(float).tolist()
 
 
+def part_file(name: str, process: int) -> str:
+    """Process ``process``'s record file ``name``: the name itself for process 0 (and a
+    one-process run), ``<stem>.p<process><suffix>`` for the others."""
+    if process == 0:
+        return name
+    stem, dot, suffix = name.partition(".")
+    return f"{stem}.p{process}{dot}{suffix}"
+
+
+def part_paths(folder: Path, name: str) -> list[Path]:
+    """Every process's file ``name`` that exists in ``folder``, process 0's first."""
+    stem, dot, suffix = name.partition(".")
+    pattern = re.compile(rf"{re.escape(stem)}\.p(\d+){re.escape(dot + suffix)}")
+    numbered = sorted((int(m.group(1)), path) for path in folder.glob(f"{stem}.p*")
+                      if (m := pattern.fullmatch(path.name)))
+    main = folder / name
+    return ([main] if main.is_file() else []) + [path for _, path in numbered]
+
+
+def read_run_records(folder: Path, name: str) -> list[dict]:
+    """The records of ``name`` (``EVAL_FILE`` or ``TRAIN_FILE``) of a run folder: one
+    file as written, or every process's files merged into a one-process run's order."""
+    parts = part_paths(Path(folder), name)
+    recs = [r for path in parts for r in read_jsonl(path)]
+    if len(parts) > 1:
+        recs.sort(key=lambda r: (r["step"], r.get("row", 0)))
+    return recs
+
+
 def _row_fields(grid: list[dict], seeds: int, row: int) -> dict:
     hp = grid[row // seeds]
     return {"run": run_name(hp), "hparams": hp, "seed_index": row % seeds, "row": row}
@@ -86,12 +121,13 @@ def _metric_fields(row: int, train: dict, diag: dict) -> dict:
 
 def eval_records(step: int, grid: list[dict], seeds: int, returns: np.ndarray,
                  scores: np.ndarray, diverged: np.ndarray, diverged_step: np.ndarray,
-                 train: dict, diag: dict) -> list[dict]:
+                 train: dict, diag: dict, first_row: int = 0) -> list[dict]:
     """One evaluation record per row. ``returns (R, E)``, ``scores (R,)`` (NaN where
-    diverged); ``train`` / ``diag`` map a metric to its ``(R, ...)`` values."""
+    diverged); ``train`` / ``diag`` map a metric to its ``(R, ...)`` values. The arrays
+    hold rows ``first_row ...`` of the run (a process's own block)."""
     records = []
     for row in range(returns.shape[0]):
-        records.append({"step": step, **_row_fields(grid, seeds, row),
+        records.append({"step": step, **_row_fields(grid, seeds, first_row + row),
                         "returns": returns[row].tolist(),
                         "return_mean": float(np.nanmean(returns[row]))
                         if np.isfinite(returns[row]).any() else math.nan,
@@ -104,11 +140,11 @@ def eval_records(step: int, grid: list[dict], seeds: int, returns: np.ndarray,
 
 def train_records(step: int, wall_time: float, updates_per_s: float | None,
                   grid: list[dict], seeds: int, diverged: np.ndarray, train: dict,
-                  diag: dict) -> list[dict]:
+                  diag: dict, first_row: int = 0) -> list[dict]:
     """One training record per row: ``train`` the window's means, ``diag`` at ``step``;
-    ``updates_per_s`` None before a chunk has been timed."""
+    ``updates_per_s`` None before a chunk has been timed; rows from ``first_row``."""
     return [{"step": step, "wall_time": wall_time, "updates_per_s": updates_per_s,
-             **_row_fields(grid, seeds, row), "diverged": bool(diverged[row]),
+             **_row_fields(grid, seeds, first_row + row), "diverged": bool(diverged[row]),
              **_metric_fields(row, train, diag)}
             for row in range(diverged.shape[0])]
 

@@ -9,6 +9,8 @@ commit, flags) is recorded beside it but not compared: a resumed run may use a n
 
 A folder is also owned by one process at a time (``FolderLock``): a second process with
 the same folder is refused, naming the first, before it reads or writes anything there.
+The N processes of one multi-process run (``mimoq_jax.distributed``) share a folder:
+process 0 holds the lock for all of them, and each writes its own record files.
 """
 
 from __future__ import annotations
@@ -165,10 +167,13 @@ class RunFolder:
     """The files of one run under ``path`` (names in ``mimoq_jax.records``).
 
     ``open`` takes the folder's lock and ``close`` gives it back (also a context
-    manager); the process exiting gives it back too."""
+    manager); the process exiting gives it back too. ``process``: this process's index in
+    a multi-process run; its records go to its own files, and only process 0 (which
+    holds the lock for the run) checks or takes the lock."""
 
-    def __init__(self, path: str | os.PathLike, keep_checkpoints: int = 2):
+    def __init__(self, path: str | os.PathLike, keep_checkpoints: int = 2, process: int = 0):
         self.path = Path(path)
+        self.process = process
         self.checkpoints = CheckpointManager(self.path / records.CHECKPOINT_DIR,
                                              keep=keep_checkpoints)
         self.lock = FolderLock(self.path / records.LOCK_FILE, self.path)
@@ -189,11 +194,17 @@ class RunFolder:
 
     @property
     def eval_path(self) -> Path:
-        return self.path / records.EVAL_FILE
+        return self.path / records.part_file(records.EVAL_FILE, self.process)
 
     @property
     def train_path(self) -> Path:
-        return self.path / records.TRAIN_FILE
+        return self.path / records.part_file(records.TRAIN_FILE, self.process)
+
+    def record_paths(self) -> list[Path]:
+        """Every process's record files in the folder (a run of another process count
+        may have written some)."""
+        return [p for name in (records.EVAL_FILE, records.TRAIN_FILE)
+                for p in records.part_paths(self.path, name)]
 
     def check_usable(self) -> None:
         """Refuse a path that is a file, a non-empty folder that is not a run folder
@@ -206,7 +217,7 @@ class RunFolder:
             raise UserError(f"--out {self.path}: {existing} is a file, not a folder")
         if not os.access(existing, os.W_OK):
             raise UserError(f"--out {self.path}: {existing} is not writable")
-        if self.path.is_dir():
+        if self.path.is_dir() and self.process == 0:
             self.lock.check_free()
         if self.path.is_dir() and not self.config_path.is_file():
             ours = (records.CHECKPOINT_DIR, records.LOCK_FILE)
@@ -265,14 +276,14 @@ class RunFolder:
         ``CheckpointManager.restore_latest``); records past it are dropped."""
         state, extra, warnings = self.checkpoints.restore_latest(template)
         step = int(extra["step"]) if extra else 0
-        for path in (self.eval_path, self.train_path):
+        for path in self.record_paths():
             records.truncate_jsonl(path, step)
         return state, extra, warnings
 
     def start_fresh(self) -> None:
         """Forget earlier records and checkpoints (``resume=False``), so a later resume
         cannot pick up a checkpoint of the run this one replaced."""
-        for path in (self.eval_path, self.train_path):
+        for path in self.record_paths():
             path.unlink(missing_ok=True)
         for step in self.checkpoints.steps():
             self.checkpoints.path(step).unlink(missing_ok=True)

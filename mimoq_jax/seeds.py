@@ -1,5 +1,6 @@
 """Many seeds in one process: ``jax.vmap`` over a leading seed axis of the train state,
-and the same axis sharded over devices with ``jax.sharding``.
+and the same axis sharded over devices with ``jax.sharding``. ``SeedRunner`` is the one
+place that puts states and data on devices.
 
 Every leaf of a seeded state has shape ``(S, ...)`` except ``step``, which all seeds share:
 keeping it unbatched keeps the lazy actor ``lax.cond`` a real branch under vmap (a batched
@@ -8,14 +9,20 @@ predicate would turn it into a select that runs the actor step every time).
 
 from __future__ import annotations
 
-from typing import Callable, Literal
+from typing import Any, Callable, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mimoq_jax.agent import MIMOQ, Metrics, TrainState
+from mimoq_jax.agent import Metrics
+from mimoq_jax.chunks import masked_update_n
+from mimoq_jax.data.replay import to_device
+
+# Any agent of ``mimoq_jax.algorithms`` and its (flax.struct) train state.
+Agent = Any
+TrainState = Any
 
 
 def state_axes(state: TrainState) -> TrainState:
@@ -23,11 +30,11 @@ def state_axes(state: TrainState) -> TrainState:
     return jax.tree.map(lambda _: 0, state).replace(step=None)
 
 
-def _axes_for(agent: MIMOQ) -> TrainState:
+def _axes_for(agent: Agent) -> TrainState:
     return state_axes(jax.eval_shape(agent.init, jax.random.PRNGKey(0)))
 
 
-def init_seeds(agent: MIMOQ, keys: jax.Array, **hparams: jax.Array) -> TrainState:
+def init_seeds(agent: Agent, keys: jax.Array, **hparams: jax.Array) -> TrainState:
     """One state per key: ``keys (S, 2)``; each hparam (``beta``, ``actor_lr``, ...) is
     ``(S,)`` -- a sweep is a seeds x values grid flattened into S."""
     names = sorted(hparams)
@@ -42,30 +49,25 @@ def seed_keys(seed: int, num_seeds: int) -> jax.Array:
     return jax.random.split(jax.random.PRNGKey(seed), num_seeds)
 
 
-def vmapped_update(agent: MIMOQ) -> Callable[[TrainState, dict], tuple[TrainState, Metrics]]:
-    """``update`` over seeds; the batch has a seed axis too: ``(S, B, ...)``."""
+def vmapped_chunk(agent: Agent, size: int
+                  ) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, Metrics]]:
+    """``masked_update_n(agent, ., data, n_active, size)`` over seeds; one dataset, shared
+    by every seed (each samples its own batches with its own key). Metrics come back
+    ``(S, size, ...)``. The state is not donated: a Ctrl-C between the call and the
+    assignment must still find the old state readable."""
     axes = _axes_for(agent)
-    return jax.jit(jax.vmap(agent.update, in_axes=(axes, 0), out_axes=(axes, 0)))
-
-
-def vmapped_update_n(agent: MIMOQ, num_steps: int
-                     ) -> Callable[[TrainState, dict], tuple[TrainState, Metrics]]:
-    """``update_n`` over seeds; one dataset, shared by every seed (each samples its own
-    batches with its own key). Metrics come back ``(S,)`` each. The state is not donated:
-    a Ctrl-C between the call and the assignment must still find the old state readable."""
-    axes = _axes_for(agent)
-    fn = jax.vmap(lambda s, d: agent.update_n(s, d, num_steps), in_axes=(axes, None),
-                  out_axes=(axes, 0))
+    fn = jax.vmap(lambda s, d, n: masked_update_n(agent, s, d, n, size),
+                  in_axes=(axes, None, None), out_axes=(axes, 0))
     return jax.jit(fn)
 
 
-def vmapped_act(agent: MIMOQ) -> Callable[[object, jax.Array], jax.Array]:
+def vmapped_act(agent: Agent) -> Callable[[object, jax.Array], jax.Array]:
     """Deterministic actions for every seed: ``actor_params (S, ...)``, ``obs (S, E, o)``
     -> ``(S, E, a)``."""
     return jax.jit(jax.vmap(agent.act))
 
 
-def vmapped_diagnostics(agent: MIMOQ) -> Callable[[TrainState, dict, jax.Array], Metrics]:
+def vmapped_diagnostics(agent: Agent) -> Callable[[TrainState, dict, jax.Array], Metrics]:
     """``diagnostics`` over seeds on one shared batch; ``keys (S, 2)``."""
     return jax.jit(jax.vmap(agent.diagnostics, in_axes=(_axes_for(agent), None, 0)))
 
@@ -119,18 +121,21 @@ def stack(states: list[TrainState]) -> TrainState:
 
 
 class SeedRunner:
-    """``update_n`` for a seeded state ``(S, ...)``, by the strategy that pays on the backend.
+    """Chunks of updates (``chunks.masked_update_n``) for a seeded state ``(S, ...)``, by
+    the strategy that pays on the backend, on this runner's devices (default: this
+    process's).
 
-    ``vmap``: one jitted, vmapped call (sharded over devices when the state is).
-    ``per_seed``: each row runs the un-vmapped ``update_n`` as its own call, rows dealt
-    round-robin over the local devices and dispatched asynchronously, so rows on different
-    host devices run at the same time. Both give the same numbers (tested).
+    ``vmap``: one jitted, vmapped call, the seed axis sharded over the devices when there
+    are several and the rows divide evenly by them. ``per_seed``: each row runs the
+    un-vmapped chunk as its own call, rows dealt round-robin over the devices and
+    dispatched asynchronously, so rows on different host devices run at the same time.
+    Both give the same numbers (tested).
 
-    Use ``put_data`` once for the dataset, then ``update_n(state, data, n)``; one executable
-    is compiled per distinct ``n`` (and, for ``per_seed``, per device).
+    ``place(state, data)`` once, then ``chunk(state, placed, n_active, size)``; one
+    executable is compiled per distinct ``size`` (and, for ``per_seed``, per device).
     """
 
-    def __init__(self, agent: MIMOQ, strategy: SeedStrategy = "auto",
+    def __init__(self, agent: Agent, strategy: SeedStrategy = "auto",
                  devices: list | None = None):
         self.agent = agent
         self.strategy = default_strategy() if strategy == "auto" else strategy
@@ -140,34 +145,48 @@ class SeedRunner:
         self.devices = list(devices) if devices is not None else jax.local_devices()
         self._fns: dict[int, Callable] = {}
 
-    def put_data(self, data: dict):
-        """The dataset placed where the strategy reads it (a copy per device for
-        ``per_seed``)."""
-        if self.strategy == "per_seed":
-            return [jax.device_put(data, d) for d in self.devices]
-        return jax.device_put(data, self.devices[0])
-
-    def _fn(self, num_steps: int) -> Callable:
-        if num_steps not in self._fns:
-            if self.strategy == "vmap":
-                self._fns[num_steps] = vmapped_update_n(self.agent, num_steps)
-            else:
-                self._fns[num_steps] = jax.jit(
-                    lambda s, d: self.agent.update_n(s, d, num_steps))
-        return self._fns[num_steps]
-
-    def update_n(self, state: TrainState, data, num_steps: int
-                 ) -> tuple[TrainState, Metrics]:
-        """``num_steps`` updates of every row; metrics come back ``(S,)`` each."""
-        fn = self._fn(num_steps)
-        if self.strategy == "vmap":
-            return fn(state, data)
+    def place(self, state: TrainState, data: dict) -> tuple[TrainState, Any]:
+        """The seeded state and the dataset (a transition dict, host or device) where the
+        strategy reads them: for ``vmap`` both sharded / replicated over a seed mesh of the
+        devices when the rows divide evenly by several, else on the first device; for
+        ``per_seed`` a copy of the dataset per device (each row is moved per call)."""
+        data = to_device(data)
         rows = jax.tree.leaves(state.key)[0].shape[0]
-        outs = []
-        for row in range(rows):  # dispatch all before waiting on any
-            dev = row % len(self.devices)
-            outs.append(fn(jax.device_put(unstack(state, row), self.devices[dev]), data[dev]))
-        new_state = stack([o[0] for o in outs])
-        metrics = {k: np.stack([np.asarray(o[1][k]) for o in outs]) for k in outs[0][1]}
-        return new_state, metrics
+        if self.strategy == "per_seed":
+            return state, [jax.device_put(data, d) for d in self.devices]
+        if len(self.devices) > 1 and rows % len(self.devices) == 0:
+            mesh = seed_mesh(self.devices)
+            return shard_seeds(state, mesh), replicate(data, mesh)
+        return state, jax.device_put(data, self.devices[0])
 
+    def first_copy(self, placed: Any) -> dict:
+        """One copy of a dataset ``place`` returned (the one a diagnostics batch reads)."""
+        return placed[0] if self.strategy == "per_seed" else placed
+
+    def _fn(self, size: int) -> Callable:
+        if size not in self._fns:
+            if self.strategy == "vmap":
+                self._fns[size] = vmapped_chunk(self.agent, size)
+            else:
+                self._fns[size] = jax.jit(
+                    lambda s, d, n: masked_update_n(self.agent, s, d, n, size))
+        return self._fns[size]
+
+    def chunk(self, state: TrainState, placed: Any, n_active: int, size: int
+              ) -> tuple[TrainState, dict[str, np.ndarray]]:
+        """``n_active`` updates of every row in the executable of ``size`` steps: the new
+        state (computed) and every step's metrics on the host, ``(S, size, ...)`` (the
+        steps past ``n_active`` did not run)."""
+        fn, n = self._fn(size), np.int32(n_active)
+        if self.strategy == "vmap":
+            state, metrics = fn(state, placed, n)
+        else:
+            outs = []
+            for row in range(jax.tree.leaves(state.key)[0].shape[0]):  # dispatch all first
+                dev = row % len(self.devices)
+                outs.append(fn(jax.device_put(unstack(state, row), self.devices[dev]),
+                               placed[dev], n))
+            state = stack([o[0] for o in outs])
+            metrics = {k: np.stack([np.asarray(o[1][k]) for o in outs]) for k in outs[0][1]}
+        state = jax.block_until_ready(state)
+        return state, {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}

@@ -29,11 +29,10 @@ from typing import Any, Callable, Iterator
 import jax
 import numpy as np
 
-from mimoq_jax import chunks, records, windows
+from mimoq_jax import chunks, distributed, records, windows
 from mimoq_jax import seeds as seeds_lib
 from mimoq_jax.config import method_summary
 from mimoq_jax.data import normalized_score
-from mimoq_jax.data.replay import to_device
 from mimoq_jax.evaluation import Evaluator
 from mimoq_jax.losses import royston_coefficient
 from mimoq_jax.run import RunFolder, git_commit, package_versions
@@ -129,7 +128,7 @@ def run_identity(config: Any, grid: list[dict], opts: LoopOptions, dataset: Any)
 def provenance(config: Any, dataset: Any, opts: LoopOptions, flags: dict | None) -> dict:
     """Recorded beside the identity, not compared on resume."""
     return {"env": dataset.spec.name, "source": dataset.source,
-            "algo": getattr(config, "algo", getattr(config, "critic", None)),
+            "algo": config.algo,
             "data_description": dataset.description, "steps": opts.steps,
             "ref_scores": list(dataset.ref_scores),
             "royston_coefficient": royston_coefficient(config.num_members),
@@ -151,56 +150,33 @@ def notice_if_slow(say: Callable[[str], None], text: str, after_seconds: float
         timer.cancel()
 
 
-class _Agents:
-    """The seeded state and the calls that run on it, placed for the backend."""
-
-    def __init__(self, agent: Any, state: Any, data: dict):
-        self.runner = seeds_lib.SeedRunner(chunks.MaskedChunks(agent))
-        if (self.runner.strategy == "vmap" and jax.device_count() > 1
-                and jax.tree.leaves(state.key)[0].shape[0] % jax.device_count() == 0):
-            mesh = seeds_lib.seed_mesh()
-            state = seeds_lib.shard_seeds(state, mesh)
-            self.data = seeds_lib.replicate(to_device(data), mesh)
-            local = self.data
-        else:
-            self.data = self.runner.put_data(to_device(data))
-            local = self.data[0] if self.runner.strategy == "per_seed" else self.data
-        self.state = state
-        self.local_data = local
-        self.diagnostics = seeds_lib.vmapped_diagnostics(agent)
-        self.act = seeds_lib.vmapped_act(agent)
-
-    def chunk(self, state: Any, size: int, n_active: int):
-        """``n_active`` updates of every row in the executable of ``size`` steps; the
-        per-step metrics ``(rows, size, ...)`` (steps past ``n_active`` did not run)."""
-        n = np.int32(n_active)
-        data = ([(d, n) for d in self.data] if self.runner.strategy == "per_seed"
-                else (self.data, n))
-        state, metrics = self.runner.update_n(state, data, size)
-        state = jax.block_until_ready(state)
-        return state, {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
-
-
 def train(agent: Any, dataset: Any, grid: list[dict], opts: LoopOptions, folder: RunFolder,
           reporter: Reporter | None = None, stop: chunks.StopRequest | None = None,
-          flags: dict | None = None) -> dict:
+          flags: dict | None = None,
+          processes: distributed.OneProcess | None = None) -> dict:
     """Train, evaluate and record every row of the grid x seeds; returns the summary.
 
     ``agent``: built from a ``Config`` (``agent.config``); ``dataset``: a
     ``mimoq_jax.data.Dataset`` (data, spec, source, identity, eval env, reference scores).
+    ``processes``: this process's part of a multi-process run
+    (``distributed.ProcessGroup``; it trains its own block of rows); default one process.
     """
     reporter = reporter or Reporter()
+    procs = processes or distributed.ONE
     cfg = agent.config
-    folder.open(run_identity(cfg, grid, opts, dataset), provenance(cfg, dataset, opts, flags))
+    lo, hi = procs.rows(len(grid) * opts.seeds)
+    procs.open(folder, run_identity(cfg, grid, opts, dataset),
+               provenance(cfg, dataset, opts, flags))
     try:
-        rows = len(grid) * opts.seeds
-        with notice_if_slow(reporter.message, f"building {rows} agent(s) ...",
+        with notice_if_slow(reporter.message, f"building {hi - lo} agent(s) ...",
                             opts.notice_seconds):
             keys = jax.numpy.tile(seeds_lib.seed_keys(opts.seed, opts.seeds), (len(grid), 1))
             hparams = {name: np.repeat([g[name] for g in grid], opts.seeds).astype(np.float32)
                        for name in grid[0]}
-            state = seeds_lib.init_seeds(agent, keys, **hparams)
-            loop = _Loop(agent, dataset, grid, opts, folder, reporter, stop, state, keys)
+            state = seeds_lib.init_seeds(agent, keys[lo:hi],
+                                         **{k: v[lo:hi] for k, v in hparams.items()})
+            loop = _Loop(agent, dataset, grid, opts, folder, reporter, stop, state,
+                         keys[lo:hi], procs, lo)
         return loop.run()
     finally:
         folder.close()
@@ -209,10 +185,14 @@ def train(agent: Any, dataset: Any, grid: list[dict], opts: LoopOptions, folder:
 class _Loop:
     """The mutable bookkeeping of one ``train`` call (state, step, divergence, scores)."""
 
-    def __init__(self, agent, dataset, grid, opts, folder, reporter, stop, state, keys):
+    def __init__(self, agent, dataset, grid, opts, folder, reporter, stop, state, keys,
+                 procs, first_row):
         self.agent, self.dataset, self.grid, self.opts = agent, dataset, grid, opts
-        self.folder, self.reporter, self.stop, self.keys = folder, reporter, stop, keys
-        self.rows = len(grid) * opts.seeds
+        self.folder, self.reporter, self.keys = folder, reporter, keys
+        # Another process's stop request is set here too, so one is always there.
+        self.stop = stop if stop is not None else chunks.StopRequest()
+        # This process's rows of the run: ``first_row ...`` (all of them in one process).
+        self.procs, self.first_row, self.rows = procs, first_row, int(keys.shape[0])
         self.step, self.div = 0, records.Divergence.none(self.rows)
         self.scores = np.full(self.rows, np.nan)
         self.record_every = record_interval(opts)
@@ -225,26 +205,43 @@ class _Loop:
         self.started, self.last_status = time.perf_counter(), None
         self._diag: tuple[int, dict] | None = None
         self._resume(state)
-        self.agents = _Agents(agent, self.state, dataset.data)
-        self.state = self.agents.state
+        # This process's devices only: in a multi-process run an agent never spans hosts.
+        self.runner = seeds_lib.SeedRunner(agent, devices=jax.local_devices())
+        self.state, self.data = self.runner.place(self.state, dataset.data)
+        self.diagnostics = seeds_lib.vmapped_diagnostics(agent)
+        self.act = seeds_lib.vmapped_act(agent)
+        if self.runner.strategy == "per_seed":
+            # One row per call, as its training runs: a row's diagnostics and actions then
+            # do not depend on how many rows a process holds (one process or many).
+            self.diagnostics = distributed.RowByRow(self.diagnostics, rows=(0, 2))
+            self.act = distributed.RowByRow(self.act, rows=(0, 1))
         data = dataset.data
         self.threshold = opts.q_divergence or records.divergence_threshold(
             data["rewards"], agent.config.gamma, opts.max_episode_steps)
         rng = np.random.default_rng(opts.seed)
         n = data["rewards"].shape[0]
         picked = rng.choice(n, min(opts.diag_batch, n), replace=False)
-        self.diag_batch = {k: v[picked] for k, v in self.agents.local_data.items()}
+        self.diag_batch = {k: v[picked] for k, v in self.runner.first_copy(self.data).items()}
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
         opts = self.opts
         evaluator = (Evaluator(self.dataset.eval_env, self.rows, opts.eval_episodes,
                                opts.max_episode_steps) if opts.eval_episodes > 0 else None)
-        sizer = _ChunkSizer(opts, self.reporter, self.rows, chunks.size_cap(self.intervals))
-        if self.stop is not None:
-            self.stop.armed = True  # a signal now asks for a checkpoint, not an exit
+        sizer = chunks.ChunkSizer(opts.chunk_steps, opts.chunk_seconds,
+                                  chunks.size_cap(self.intervals), self.reporter.message,
+                                  self.rows)
+        self.stop.armed = True  # a signal now asks for a checkpoint, not an exit
         try:
-            while self.step < opts.steps and not self.div.diverged.all():
+            while self.step < opts.steps:
+                # Every process of a run stops, or goes on, at the same step alike.
+                verdict = self.procs.next_chunk(self.stop, bool(self.div.diverged.all()),
+                                                sizer.size)
+                if verdict.all_diverged:
+                    break
+                if verdict.stop:
+                    raise chunks.StopRequested
+                sizer.size = verdict.size
                 n = chunks.next_chunk_length(self.step, opts.steps, sizer.size,
                                              self.intervals)
                 per_step = self._train_chunk(sizer, n)
@@ -266,16 +263,18 @@ class _Loop:
             raise chunks.Interrupted(self.step, self.stop.reason,
                                      self.checkpointed or None) from None
         finally:
-            if self.stop is not None:
-                self.stop.armed = False
+            self.stop.armed = False
             if evaluator is not None:
                 evaluator.close()
-        if self.div.diverged.all():
+        run = self.procs.all_rows({"scores": self.scores, "diverged": self.div.diverged,
+                                   "diverged_step": self.div.step})
+        div = records.Divergence(run["diverged"], run["diverged_step"])
+        if div.diverged.all():
             self.reporter.message(f"every agent diverged by step {self.step}; stopping")
             self._checkpoint()
-        summary = records.final_scores_summary(self.grid, opts.seeds, self.scores, self.div,
+        summary = records.final_scores_summary(self.grid, opts.seeds, run["scores"], div,
                                                self.step)
-        self.folder.write_summary(summary)
+        self.procs.write_summary(self.folder, summary)
         return summary
 
     # ------------------------------------------------------------------ its parts
@@ -283,7 +282,7 @@ class _Loop:
         """At a multiple of ``interval`` or the last step: a window ends here."""
         return self.step % interval == 0 or self.step == self.opts.steps
 
-    def _status_due(self, sizer: "_ChunkSizer") -> bool:
+    def _status_due(self, sizer: "chunks.ChunkSizer") -> bool:
         opts = self.opts
         if self.step == opts.steps:
             return True
@@ -300,9 +299,9 @@ class _Loop:
     def _resume(self, state) -> None:
         self.state = state
         if not self.opts.resume:
-            self.folder.start_fresh()
+            self.procs.start_fresh(self.folder)
             return
-        restored, extra, warnings = self.folder.restore(state)
+        restored, extra, warnings = self.procs.restore(self.folder, state)
         for w in warnings:
             self.reporter.message(f"warning: {w}")
         if restored is not None:
@@ -321,17 +320,17 @@ class _Loop:
                     "steps from there")
             self.windows = {k: w or windows.Window() for k, w in saved.items()}
 
-    def _train_chunk(self, sizer: "_ChunkSizer", n: int) -> dict:
-        if self.stop:
-            raise chunks.StopRequested
+    def _train_chunk(self, sizer: "chunks.ChunkSizer", n: int) -> dict:
         size, state = sizer.size, self.state
         t0 = time.perf_counter()
         notice = (f"compiling a {size}-step chunk for {self.rows} agent(s) ..."
                   if size not in sizer.compiled else None)
         with (notice_if_slow(self.reporter.message, notice, self.opts.notice_seconds)
               if notice else contextlib.nullcontext()):
+            # Where other processes must stop at the same step, a chunk runs to its end.
             new_state, per_step = chunks.run_in_background(
-                lambda: self.agents.chunk(state, size, n), self.stop)
+                lambda: self.runner.chunk(state, self.data, n, size),
+                self.stop if self.procs.abandons_chunks else None)
         self.state, self.step = new_state, self.step + n
         sizer.measured(size, n, time.perf_counter() - t0, self.opts.steps - self.step)
         return per_step
@@ -341,20 +340,22 @@ class _Loop:
         every step since the last judgement), so the step a row is marked at is a window
         end, the same for any chunking."""
         window = max(self.windows.values(), key=lambda w: w.steps)
-        train = windows.means(window)
-        self.div, newly = records.update_divergence(self.div, train, self.threshold,
+        window_means = windows.means(window)
+        self.div, newly = records.update_divergence(self.div, window_means, self.threshold,
                                                     self.step)
         for row in np.flatnonzero(newly):
+            run_row = self.first_row + row
             self.reporter.message(
-                f"warning: row {row} ({records.run_name(self.grid[row // self.opts.seeds])}, "
-                f"seed {row % self.opts.seeds}) diverged by step {self.step}"
-                + (f" (|Q| max {train['q_abs_max'][row]:.3g})" if "q_abs_max" in train
-                   else ""))
+                f"warning: row {run_row} "
+                f"({records.run_name(self.grid[run_row // self.opts.seeds])}, "
+                f"seed {run_row % self.opts.seeds}) diverged by step {self.step}"
+                + (f" (|Q| max {window_means['q_abs_max'][row]:.3g})"
+                   if "q_abs_max" in window_means else ""))
 
     def _diagnostics(self) -> dict:
         """The diagnostics of the current state (computed once per step)."""
         if self._diag is None or self._diag[0] != self.step:
-            diag = jax.device_get(self.agents.diagnostics(self.state, self.diag_batch,
+            diag = jax.device_get(self.diagnostics(self.state, self.diag_batch,
                                                           self.keys))
             self._diag = (self.step, {k: np.asarray(v) for k, v in diag.items()})
         return self._diag[1]
@@ -367,13 +368,14 @@ class _Loop:
 
     def _evaluate(self, evaluator) -> None:
         opts = self.opts
-        train = self._take_window("eval")
+        window_means = self._take_window("eval")
         if evaluator is None:
             return
         live = ~self.div.diverged
-        act = self.agents.act
+        act = self.act
         result = evaluator.run(lambda obs: np.asarray(act(self.state.actor_params, obs)),
-                               seed=records.eval_seed(opts.seed, self.step), active=live)
+                               seed=records.eval_seed(opts.seed, self.step), active=live,
+                               first_seed=self.first_row)
         finite = np.isfinite(result.returns)
         per_row = np.where(finite.any(axis=1), np.where(finite, result.returns, 0.0).sum(1)
                            / np.maximum(finite.sum(1), 1), np.nan)
@@ -381,33 +383,35 @@ class _Loop:
                                normalized_score(self.dataset.spec, per_row))
         recs = records.eval_records(
             self.step, self.grid, opts.seeds, result.returns, self.scores, self.div.diverged,
-            self.div.step, train, self._diagnostics())
+            self.div.step, window_means, self._diagnostics(), first_row=self.first_row)
         self.folder.append(self.folder.eval_path, recs)
         self.reporter.records("eval", recs)
 
     def _record(self, rate: float | None) -> None:
         """A training record per row: the window's means and the diagnostics now."""
-        train = self._take_window("train")
+        window_means = self._take_window("train")
         wall = time.perf_counter() - self.started
         recs = records.train_records(self.step, wall, rate, self.grid, self.opts.seeds,
-                                     self.div.diverged, train, self._diagnostics())
+                                     self.div.diverged, window_means, self._diagnostics(),
+                                     first_row=self.first_row)
         self.folder.append(self.folder.train_path, recs)
         self.reporter.records("train", recs)
 
-    def _status(self, chunk: dict, sizer: "_ChunkSizer") -> None:
+    def _status(self, chunk: dict, sizer: "chunks.ChunkSizer") -> None:
         """A status line: the last chunk's means over the live rows."""
         opts, live = self.opts, ~self.div.diverged
         self.last_status = time.perf_counter()
         diag = self._diagnostics()
-        pick = lambda v: None if v is None else records.live_mean(
+        live_mean = lambda v: None if v is None else records.live_mean(
             np.asarray(v, float).reshape(self.rows, -1).mean(axis=1), live)
         measured = sizer.rate is not None
         self.reporter.status(Status(
             step=self.step, steps=opts.steps, updates_per_s=sizer.rate, rows=self.rows,
-            critic_loss=pick(chunk.get("critic_loss")), q_mean=pick(chunk.get("q_mean")),
-            q_spread=pick(diag.get("q_data_spread")),
-            q_pi_spread=pick(diag.get("q_pi_spread")),
-            alpha=pick(chunk.get("alpha")), score=finite_mean_std(self.scores),
+            critic_loss=live_mean(chunk.get("critic_loss")),
+            q_mean=live_mean(chunk.get("q_mean")),
+            q_spread=live_mean(diag.get("q_data_spread")),
+            q_pi_spread=live_mean(diag.get("q_pi_spread")),
+            alpha=live_mean(chunk.get("alpha")), score=finite_mean_std(self.scores),
             eta_seconds=(opts.steps - self.step) * sizer.seconds_per_step if measured else None,
             diverged=int(self.div.diverged.sum())))
 
@@ -417,49 +421,8 @@ class _Loop:
         side = {}
         for name, window in self.windows.items():
             side.update(windows.to_arrays(window, name))
-        self.folder.save_checkpoint(self.step, self.state, {
+        self.procs.save_checkpoint(self.folder, self.step, self.state, {
             "step": self.step, "diverged": self.div.diverged.tolist(),
             "diverged_step": self.div.step.tolist(), "last_score": self.scores.tolist()},
             side)
         self.checkpointed = self.step
-
-
-class _ChunkSizer:
-    """Picks the chunk size: a probe size first; once a full chunk that did not compile
-    has been timed, a smaller power of two if the probe takes much longer than
-    ``chunk_seconds`` (a signal waits for at most a chunk), or a larger one if it is so
-    short that dispatch dominates and enough steps remain to repay one more compilation."""
-
-    def __init__(self, opts: LoopOptions, reporter: Reporter, rows: int, cap: int):
-        # No chunk is longer than ``cap``: the loop cuts them at shorter intervals.
-        self.sizes = tuple(s for s in chunks.CHUNK_SIZES if s <= cap)
-        self.size = opts.chunk_steps or min(chunks.PROBE_STEPS, cap)
-        self.target, self.reporter, self.rows = opts.chunk_seconds, reporter, rows
-        self.compiled: set[int] = set()
-        self.settled = opts.chunk_steps > 0
-        self.just_compiled = False
-        self.seconds_per_step = float("nan")
-
-    @property
-    def rate(self) -> float | None:
-        """Updates per second of the last timed chunk (None before one)."""
-        return None if np.isnan(self.seconds_per_step) else 1.0 / self.seconds_per_step
-
-    def measured(self, size: int, n: int, seconds: float, remaining: int) -> None:
-        self.just_compiled = size not in self.compiled
-        if self.just_compiled:
-            self.compiled.add(size)
-            self.reporter.message(f"compiled a {size}-step chunk for {self.rows} agent(s) "
-                                  f"(with its first {n} steps) in {seconds:.1f} s")
-            return
-        if n < size // 2 and not np.isnan(self.seconds_per_step):
-            return  # a short chunk (cut at a boundary) times dispatch more than updates
-        self.seconds_per_step = seconds / n
-        if self.settled or n < size // 2:
-            return
-        self.settled = True
-        best = chunks.choose_chunk_size(self.seconds_per_step, self.target, self.sizes)
-        chunk_seconds = size * self.seconds_per_step
-        if chunk_seconds > 2 * self.target or (
-                chunk_seconds < self.target / 8 and remaining >= 8 * best):
-            self.size = best

@@ -5,9 +5,9 @@ per-row totals one step after another, in float64 (``np.cumsum`` accumulates in 
 where ``np.sum`` would pair values up differently for different chunk lengths). So a
 window's totals -- and the records' means made from them -- are the same numbers for any
 cut of its steps into chunks, and after a checkpoint round trip (``to_arrays`` /
-``from_arrays``). The reduction is ``agent.reduce_metrics``'s: actor metrics over the
-steps that ran the actor, ``q_abs_max`` as a max, ``nonfinite`` as a count, every other
-metric as a mean.
+``from_arrays``). This is the one reduction of per-step metrics (records, status lines,
+``reduce``): actor metrics over the steps that ran the actor, ``q_abs_max`` as a max,
+``nonfinite`` as a count, every other metric as a mean.
 """
 
 from __future__ import annotations
@@ -16,8 +16,11 @@ import dataclasses
 
 import numpy as np
 
-from mimoq_jax.agent import ACTOR_METRICS
-
+# Every agent's actor-step metrics (MIMO-Q's family, then TD3-BC's): zeros on the steps
+# that skip the actor, so they are averaged over the steps that ran it only. An agent
+# whose actor steps every update (BC, IQL) has ``policy_updated = 1`` throughout.
+ACTOR_METRICS = ("actor_loss", "alpha_loss", "entropy", "log_likelihood_data", "q_pi_min",
+                 "beta_effective", "td3bc_lambda", "td3bc_bc_loss", "td3bc_q_pi")
 MAX_METRICS = ("q_abs_max",)
 COUNT_METRICS = ("nonfinite",)
 POLICY_FLAG = "policy_updated"  # 1 on a step that ran the actor (and temperature) step
@@ -76,6 +79,12 @@ def means(window: Window) -> dict[str, np.ndarray]:
         else:
             out[name] = total / window.steps
     return out
+
+
+def reduce(per_step: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    """The first ``n`` steps of per-step metrics ``(R, T, ...)`` as one value per row
+    ``(R, ...)``: the means of a window of just those steps."""
+    return means(add(Window(), per_step, n))
 
 
 def to_arrays(window: Window, prefix: str) -> dict[str, np.ndarray]:

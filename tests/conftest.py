@@ -15,8 +15,8 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import pytest
 
-from mimoq_jax.data.random_data import random_action_dataset
 from mimoq_jax.data import write_d4rl
+from tests.random_data import random_action_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -12,16 +12,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mimoq_jax.agent import MIMOQ
+from mimoq_jax.algorithms import make_agent
 from mimoq_jax.config import Config
-from mimoq_jax.seeds import (SeedRunner, init_seeds, replicate, seed_keys, seed_mesh,
-                             shard_seeds, vmapped_update_n)
+from mimoq_jax.seeds import SeedRunner, init_seeds, seed_keys, vmapped_chunk
 
 
 def main() -> None:
     assert len(jax.devices()) == 2, jax.devices()
-    agent = MIMOQ(Config(num_members=3, hidden_dims=(16,), actor_hidden_dims=(16,),
-                         batch_size=12), 3, 2)
+    agent = make_agent(Config(num_members=3, hidden_dims=(16,), actor_hidden_dims=(16,),
+                              batch_size=12), 3, 2)
     rng = np.random.default_rng(0)
     n = 48
     data = {"observations": rng.normal(size=(n, 3)), "actions": rng.uniform(-1, 1, (n, 2)),
@@ -31,18 +30,20 @@ def main() -> None:
     keys = seed_keys(0, 2)
     num_steps = 3
 
-    # The update donates its input state: each run gets its own copy of the initial state.
+    # Each run gets its own copy of the initial state.
     host_state = jax.tree.map(np.asarray, init_seeds(agent, keys))
     state_plain = jax.tree.map(jnp.asarray, host_state)
-    state_sharded = jax.tree.map(jnp.asarray, host_state)
-    mesh = seed_mesh()
-    assert mesh.size == 2
-    state_sharded = shard_seeds(state_sharded, mesh)
+    # The runner shards the seed axis over both devices (2 rows, 2 devices).
+    runner_vmap = SeedRunner(agent, "vmap")
+    state_sharded, placed_sharded = runner_vmap.place(jax.tree.map(jnp.asarray, host_state),
+                                                      data)
     for leaf in jax.tree.leaves(state_sharded.replace(step=None)):
         assert len(leaf.sharding.device_set) == 2, leaf.sharding
-    fn = vmapped_update_n(agent, num_steps)
-    out_plain, info_plain = fn(state_plain, data)
-    out_sharded, info_sharded = fn(state_sharded, replicate(data, mesh))
+    fn = vmapped_chunk(agent, num_steps)
+    n_active = np.int32(num_steps)
+    out_plain, info_plain = fn(state_plain, data, n_active)
+    out_sharded, info_sharded = runner_vmap.chunk(state_sharded, placed_sharded, num_steps,
+                                                  num_steps)
     jax.block_until_ready((out_plain, out_sharded))
 
     assert out_sharded.step.shape == () and int(out_sharded.step) == num_steps
@@ -64,13 +65,12 @@ def main() -> None:
     # The CPU path (each seed its own un-vmapped call, seeds dealt over both devices) gives
     # the vmapped path's parameters, over two calls so the shared step carries across.
     runner = SeedRunner(agent, "per_seed")
-    placed = runner.put_data(data)
+    state_seed, placed = runner.place(jax.tree.map(jnp.asarray, host_state), data)
     assert {next(iter(jax.tree.leaves(d)[0].devices())) for d in placed} == set(jax.devices())
     state_vmap = jax.tree.map(jnp.asarray, host_state)
-    state_seed = jax.tree.map(jnp.asarray, host_state)
     for _ in range(2):
-        state_vmap, info_vmap = fn(state_vmap, data)
-        state_seed, info_seed = runner.update_n(state_seed, placed, num_steps)
+        state_vmap, info_vmap = fn(state_vmap, data, n_active)
+        state_seed, info_seed = runner.chunk(state_seed, placed, num_steps, num_steps)
     assert int(state_seed.step) == 2 * num_steps
     flat_vmap = jax.tree_util.tree_leaves_with_path((state_vmap, info_vmap))
     flat_seed = jax.tree.leaves((state_seed, info_seed))

@@ -1,4 +1,4 @@
-"""Tests for mimoq_jax.config and mimoq_jax.agent (init / update / update_n / act / diagnostics).
+"""Tests for mimoq_jax.config and mimoq_jax.agent (init / update / a chunk / act / diagnostics).
 
 Compiling is what costs here (a tiny update takes seconds to compile and milliseconds to
 run), so one agent and one set of jitted functions serve most tests; ``test_seeds.py``
@@ -15,8 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mimoq_jax import losses
-from mimoq_jax.agent import MIMOQ, MIMOQ_ACTOR_METRICS, TrainState, reduce_metrics
+from mimoq_jax import chunks, losses, windows
+from mimoq_jax.agent import SACAgent, TrainState
+from mimoq_jax.algorithms import make_agent
 from mimoq_jax.config import DATASET_KINDS, Config, preset_for, preset_names
 from mimoq_jax.data.replay import sample_batch
 from mimoq_jax.networks import sample_action, split_members, tile_members
@@ -28,12 +29,24 @@ N_ROWS = 64
 N_STEPS = 5
 CFG = Config(num_members=K, hidden_dims=(16,), actor_hidden_dims=(16,), batch_size=B,
              gamma=0.5, tau=0.05, policy_freq=2)
-AGENT = MIMOQ(CFG, OBS, ACT)
+AGENT = make_agent(CFG, OBS, ACT)
 # One jitted init for every state in this file (the critic lr is a leaf of the state).
 INIT = jax.jit(lambda key, critic_lr: AGENT.init(key, critic_lr=critic_lr))
 UPDATE = jax.jit(AGENT.update)
-UPDATE_N = jax.jit(AGENT.update_n, static_argnums=2)
+# A chunk of N_STEPS updates, every step's metrics (N_STEPS, ...).
+CHUNK = jax.jit(lambda state, data: chunks.masked_update_n(AGENT, state, data, N_STEPS,
+                                                           N_STEPS))
 DEFAULT_LR = np.float32(CFG.critic_lr)
+# The metrics of MIMO-Q's actor / temperature step (zeros on the steps that skip it).
+ACTOR_STEP_METRICS = ("actor_loss", "alpha_loss", "entropy", "log_likelihood_data",
+                      "q_pi_min", "beta_effective")
+
+
+def chunk_means(state: TrainState, data: dict) -> tuple[TrainState, dict]:
+    """A chunk of N_STEPS updates, its metrics reduced as a record reduces them."""
+    state, per_step = CHUNK(state, data)
+    rows = {k: np.asarray(v)[None] for k, v in per_step.items()}
+    return state, {k: v[0] for k, v in windows.reduce(rows, N_STEPS).items()}
 
 
 def make_data(seed: int = 0, n: int = N_ROWS, reward: float | None = None,
@@ -95,7 +108,7 @@ def test_config_validate_refuses(overrides, field):
     with pytest.raises(ValueError, match=field):
         cfg.validate()
     with pytest.raises(ValueError):
-        MIMOQ(cfg, OBS, ACT)
+        make_agent(cfg, OBS, ACT)
 
 
 def test_config_validate_accepts_edges_and_presets():
@@ -129,7 +142,7 @@ def test_update_jits_and_metrics_finite(trajectory):
     states, metrics = trajectory
     for i, info in enumerate(metrics):
         for name in ("critic_loss", "q_mean", "q_abs_max", "target_mean", "alpha",
-                     "policy_updated", *MIMOQ_ACTOR_METRICS):
+                     "policy_updated", *ACTOR_STEP_METRICS):
             assert name in info, name
             chex.assert_shape(info[name], ())
         chex.assert_tree_all_finite(info)
@@ -150,7 +163,7 @@ def test_lazy_policy_improvement(trajectory):
     assert np.asarray(s2.log_alpha).tobytes() == np.asarray(s1.log_alpha).tobytes()
     assert _leaves_equal(s2.actor_opt_state, s1.actor_opt_state)
     assert _leaves_equal(s2.alpha_opt_state, s1.alpha_opt_state)
-    for name in MIMOQ_ACTOR_METRICS:
+    for name in ACTOR_STEP_METRICS:
         assert float(m1[name]) == 0.0
     # ... while the critic still moves.
     assert not _leaves_equal(s2.critic_params, s1.critic_params)
@@ -172,7 +185,7 @@ def test_target_follows_polyak(trajectory):
         assert not _leaves_equal(new.target_critic_params, new.critic_params)
 
 
-def _expected_critic_loss(agent: MIMOQ, state: TrainState, batch: dict) -> jax.Array:
+def _expected_critic_loss(agent: SACAgent, state: TrainState, batch: dict) -> jax.Array:
     """The critic loss of ``agent.update``'s first step, rebuilt from the public pieces."""
     k = agent.config.num_members
     _, critic_key, _ = jax.random.split(state.key, 3)
@@ -198,9 +211,17 @@ def test_critic_loss_metric_matches_recomputation(state0, trajectory, batches):
                                atol=1e-7)
 
 
-def test_update_n_equals_python_loop(state0):
+def test_actor_step_metrics_are_averaged_over_actor_steps_by_the_reduction():
+    assert set(ACTOR_STEP_METRICS) <= set(windows.ACTOR_METRICS)
+    state = jax.eval_shape(AGENT.init, jax.random.PRNGKey(0))
+    batch = make_data(n=B)
+    _, info = jax.eval_shape(AGENT.actor_step, state, batch, jax.random.PRNGKey(1))
+    assert set(info) == set(ACTOR_STEP_METRICS)
+
+
+def test_a_chunk_equals_a_python_loop(state0):
     data = make_data(seed=1)
-    state_scan, info_scan = UPDATE_N(state0, data, N_STEPS)
+    state_scan, per_step = CHUNK(state0, data)
     state, infos = state0, []
     for _ in range(N_STEPS):
         key, sample_key = jax.random.split(state.key)
@@ -209,19 +230,24 @@ def test_update_n_equals_python_loop(state0):
         infos.append(info)
     chex.assert_trees_all_close(state_scan, state, rtol=1e-5, atol=1e-6)
     assert int(state_scan.step) == N_STEPS
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *infos)
-    chex.assert_trees_all_close(info_scan, reduce_metrics(stacked), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(float(info_scan["critic_loss"]),
+    for name, values in per_step.items():
+        chex.assert_shape(values, (N_STEPS,))
+        if name != "nonfinite":
+            np.testing.assert_allclose(values, [float(i[name]) for i in infos], rtol=1e-5,
+                                       atol=1e-6, err_msg=name)
+    assert not np.any(per_step["nonfinite"])
+    _, means = chunk_means(state0, data)
+    np.testing.assert_allclose(means["critic_loss"],
                                np.mean([float(i["critic_loss"]) for i in infos]), rtol=1e-5)
     # Actor metrics are averaged over the steps that ran the actor (0, 2, 4) only.
-    np.testing.assert_allclose(float(info_scan["actor_loss"]),
+    np.testing.assert_allclose(means["actor_loss"],
                                np.mean([float(infos[i]["actor_loss"]) for i in (0, 2, 4)]),
                                rtol=1e-5)
-    assert float(info_scan["nonfinite"]) == 0.0
+    assert float(means["nonfinite"]) == 0.0
 
 
 def test_members_still_differ_after_updates(state0):
-    state, _ = UPDATE_N(state0, make_data(seed=2), N_STEPS)
+    state, _ = CHUNK(state0, make_data(seed=2))
     data = make_data(seed=3, n=B)
     for name, layer in state.critic_params["params"].items():
         init_layer = state0.critic_params["params"][name]
@@ -237,7 +263,7 @@ def test_members_still_differ_after_updates(state0):
 
 # ------------------------------------------------------------------ variants
 def test_split_batching(state0, batches):
-    agent = MIMOQ(dataclasses.replace(CFG, batching="split"), OBS, ACT)
+    agent = make_agent(dataclasses.replace(CFG, batching="split"), OBS, ACT)
     batch = batches[0]
     # Same critic tree as tile: the state of the tile agent fits.
     state, info = jax.jit(agent.update)(state0, batch)
@@ -251,7 +277,7 @@ def test_split_batching(state0, batches):
 
 
 def test_ensemble_critic_runs(batches):
-    agent = MIMOQ(dataclasses.replace(CFG, critic="ensemble"), OBS, ACT)
+    agent = make_agent(dataclasses.replace(CFG, algo="sac_n"), OBS, ACT)
 
     @jax.jit
     def init_and_update(key, batch):
@@ -311,7 +337,7 @@ def test_diagnostics_finite(trajectory, batches):
 def test_beta_q_scaled_weighs_likelihood_by_mean_abs_q(state0, batches):
     """With ``beta_q_scaled`` the likelihood weight is beta x mean |min_k Q(s, a')|: the
     logged effective beta equals that product recomputed from the same sampled actions."""
-    agent = MIMOQ(dataclasses.replace(CFG, beta_q_scaled=True), OBS, ACT)
+    agent = make_agent(dataclasses.replace(CFG, beta_q_scaled=True), OBS, ACT)
     state = state0.replace(hparams=state0.hparams.replace(beta=jnp.float32(0.5)))
     _, info = jax.jit(agent.update)(state, batches[0])
     key = jax.random.split(state.key, 3)[2]  # the actor step's key inside ``update``
@@ -334,7 +360,7 @@ def test_q_moves_toward_discounted_return():
     data = make_data(seed=6, reward=1.0, terminal_every=0)
     state = INIT(jax.random.PRNGKey(7), np.float32(1e-3))
     for _ in range(300 // N_STEPS):
-        state, info = UPDATE_N(state, data, N_STEPS)
+        state, info = chunk_means(state, data)
     q = AGENT.critic.apply(state.critic_params, tile_members(data["observations"], K),
                            tile_members(data["actions"], K))
     q_mean = float(jnp.mean(q))

@@ -15,19 +15,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mimoq_jax import seeds
-from mimoq_jax.agent import MIMOQ
-from mimoq_jax.algorithms import (AGENTS, ALGORITHMS, BASE_SWEEPABLE, BC, CQL, EDAC, IQL, PBRL,
-                                  TD3BC, MIMOQAgent, make_agent, sweepable)
+from mimoq_jax import seeds, windows
+from mimoq_jax.agent import BASE_SWEEPABLE, SACAgent
+from mimoq_jax.algorithms import (ALGORITHMS, BASELINES, BC, CQL, EDAC, IQL, MIMOQ, PBRL,
+                                  SAC_FAMILY, TD3BC, make_agent, sweepable)
 from mimoq_jax.algorithms import cql as cql_lib
 from mimoq_jax.algorithms import edac as edac_lib
 from mimoq_jax.algorithms import pbrl as pbrl_lib
-from mimoq_jax.config import DATASET_KINDS, PRESETS, Config, preset_for, preset_reason
+from mimoq_jax.config import (DATASET_KINDS, PRESETS, Config, critic_of, preset_for,
+                              preset_reason)
 from mimoq_jax.networks import tile_members
 
 OBS, ACT, B, K = 5, 2, 8, 3
 SMALL = dict(hidden_dims=(16,), actor_hidden_dims=(16,), batch_size=B, num_members=K)
-# The MIMO-Q family (MIMOQ subclasses), each with a scalar to sweep.
+# The SAC family (one SACAgent, each with its own critic step), each with a scalar to sweep.
 SWEEP = {"mimoq": "beta", "sac_n": "beta", "edac": "eta", "cql": "cql_alpha",
          "pbrl": "pbrl_beta_in"}
 
@@ -58,23 +59,24 @@ def make_batch(seed: int = 0, n: int = B) -> dict[str, jax.Array]:
 
 # ------------------------------------------------------------------ registry, config
 def test_registry_covers_every_algo():
-    assert set(AGENTS) == set(ALGORITHMS) == {"mimoq", "sac_n", "edac", "cql", "pbrl", "bc",
-                                              "td3_bc", "iql"}
-    expected = {"mimoq": MIMOQAgent, "sac_n": MIMOQAgent, "edac": EDAC, "cql": CQL,
-                "pbrl": PBRL, "bc": BC, "td3_bc": TD3BC, "iql": IQL}
+    assert set(SAC_FAMILY) | set(BASELINES) == set(ALGORITHMS) == {
+        "mimoq", "sac_n", "edac", "cql", "pbrl", "bc", "td3_bc", "iql"}
+    algorithm = {"mimoq": MIMOQ, "sac_n": MIMOQ, "edac": EDAC, "cql": CQL, "pbrl": PBRL}
+    baseline = {"bc": BC, "td3_bc": TD3BC, "iql": IQL}
     for algo in ALGORITHMS:
         agent = make_agent(small_config(algo), OBS, ACT, make_episodes())
-        assert type(agent) is expected[algo]
-        # the MIMO-Q family subclasses MIMOQ; BC, TD3-BC and IQL are standalone
-        assert isinstance(agent, MIMOQ) == (algo in SWEEP)
+        # the SAC family is one agent with the algorithm's critic step; the rest their own
         if algo in SWEEP:
-            assert set(BASE_SWEEPABLE) <= set(sweepable(algo))
+            assert type(agent) is SACAgent and agent.algorithm is algorithm[algo]
+            assert set(BASE_SWEEPABLE) <= set(sweepable(algo)) == set(agent.sweepable())
+        else:
+            assert type(agent) is baseline[algo]
     assert "eta" in sweepable("edac") and "cql_alpha" in sweepable("cql")
     assert "pbrl_beta_in" in sweepable("pbrl") and "eta" not in sweepable("cql")
     with pytest.raises(ValueError, match="unknown algo"):
         sweepable("bcq")
-    with pytest.raises(ValueError, match="EDAC runs algo edac"):
-        EDAC(small_config("cql"), OBS, ACT)
+    with pytest.raises(ValueError, match="SACAgent runs algo edac"):
+        SACAgent(small_config("cql"), OBS, ACT, EDAC)
 
 
 def test_init_refuses_a_scalar_the_algorithm_does_not_have():
@@ -82,20 +84,16 @@ def test_init_refuses_a_scalar_the_algorithm_does_not_have():
         make_agent(small_config("cql"), OBS, ACT).init(jax.random.PRNGKey(0), eta=1.0)
 
 
-def test_critic_follows_algo_and_old_spelling_still_works():
-    assert Config().critic == "mimo" and Config(algo="pbrl").critic == "ensemble"
-    assert Config(critic="ensemble").algo == "sac_n"
-    assert Config(critic="mimo").algo == "mimoq"
-    sac_n = Config(critic="ensemble")
-    # replace() re-reads the derived critic: it must not undo an algo change.
-    assert dataclasses.replace(sac_n, algo="mimoq").algo == "mimoq"
-    assert dataclasses.replace(sac_n, num_members=3).algo == "sac_n"
-    assert dataclasses.replace(Config(), critic="ensemble").algo == "sac_n"
+def test_critic_follows_algo_and_is_not_a_setting():
+    assert critic_of("mimoq") == "mimo"
+    assert {critic_of(a) for a in ALGORITHMS if a != "mimoq"} == {"ensemble"}
     assert "critic" not in {f.name for f in dataclasses.fields(Config)}
-    with pytest.raises(ValueError, match="contradicts"):
-        Config(algo="edac", critic="mimo")
-    with pytest.raises(ValueError, match="critic"):
-        Config(critic="nope")
+    assert not hasattr(Config(), "critic")
+    # Only algo names the method: a critic= keyword is refused, naming it.
+    with pytest.raises(TypeError, match="critic"):
+        Config(critic="ensemble")
+    with pytest.raises(TypeError, match="critic"):
+        dataclasses.replace(Config(), critic="ensemble")
 
 
 @pytest.mark.parametrize("overrides, field", [
@@ -193,7 +191,7 @@ def test_conservative_penalty_matches_a_loop():
 def test_cql_samples_uniform_and_policy_actions_with_their_densities():
     agent = make_agent(small_config("cql", num_members=2, cql_num_actions=4), OBS, ACT)
     state = agent.init(jax.random.PRNGKey(3))
-    act, log_d = agent.sampled_actions(state, make_batch(), jax.random.PRNGKey(4))
+    act, log_d = cql_lib.sampled_actions(agent, state, make_batch(), jax.random.PRNGKey(4))
     chex.assert_shape(act, (12, B, ACT))
     chex.assert_shape(log_d, (12, B))
     np.testing.assert_allclose(log_d[:4], -ACT * math.log(2.0))  # U(-1, 1)^A
@@ -205,11 +203,11 @@ def test_cql_lagrange_raises_its_weight_while_the_gap_is_exceeded():
     agent = make_agent(small_config("cql", num_members=2, cql_lagrange=True), OBS, ACT)
     state = agent.init(jax.random.PRNGKey(5), cql_target_gap=-100.0)  # always exceeded
     new, info = jax.jit(agent.update)(state, make_batch())
-    assert float(new.log_alpha_prime) > float(state.log_alpha_prime)
+    assert float(new.own.log_alpha_prime) > float(state.own.log_alpha_prime)
     assert float(info["cql_alpha_prime"]) == pytest.approx(1.0)
     state = agent.init(jax.random.PRNGKey(5), cql_target_gap=100.0)  # never reached
     new, _ = jax.jit(agent.update)(state, make_batch())
-    assert float(new.log_alpha_prime) < float(state.log_alpha_prime)
+    assert float(new.own.log_alpha_prime) < float(state.own.log_alpha_prime)
 
 
 # ------------------------------------------------------------------ PBRL
@@ -280,11 +278,13 @@ def test_update_runs_for_two_seeds_that_differ(algo):
     name = SWEEP[algo]
     state = seeds.init_seeds(agent, keys, **{name: np.array([0.5, 2.0], np.float32)})
     assert np.shape(state.step) == ()
-    np.testing.assert_array_equal(np.asarray(getattr(state.hparams, name)), [0.5, 2.0])
+    own = state.hparams if name == "beta" else state.hparams.own
+    np.testing.assert_array_equal(np.asarray(getattr(own, name)), [0.5, 2.0])
     runner = seeds.SeedRunner(agent)
-    data = runner.put_data(make_batch(seed=9, n=64))
-    new, info = runner.update_n(state, data, 3)
+    state, data = runner.place(state, make_batch(seed=9, n=64))
+    new, per_step = runner.chunk(state, data, 3, 4)
     assert int(new.step) == 3
+    info = windows.reduce(per_step, 3)
     for metric in ("critic_loss", "q_mean", "q_abs_max", "target_mean", "actor_loss",
                    "alpha", "nonfinite"):
         chex.assert_shape(np.asarray(info[metric]), (2,))

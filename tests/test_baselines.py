@@ -21,7 +21,6 @@ import pytest
 
 from experiments.train_report import status_line
 from mimoq_jax import records, seeds, windows
-from mimoq_jax.agent import ACTOR_METRICS, reduce_metrics
 from mimoq_jax.algorithms import BC, IQL, TD3BC, make_agent
 from mimoq_jax.algorithms import iql as iql_lib
 from mimoq_jax.algorithms import td3_bc as td3_lib
@@ -306,7 +305,9 @@ def test_td3_bc_actor_and_targets_move_only_every_policy_freq_updates(freq):
 def test_td3_bc_actor_metrics_average_over_actor_steps_only():
     data = episodes()
     agent = make_agent(config("td3_bc"), OBS, ACT, data)
-    assert set(td3_lib.TD3BC_ACTOR_METRICS) <= set(ACTOR_METRICS)
+    state = jax.eval_shape(agent.init, jax.random.PRNGKey(3))
+    _, actor_metrics = jax.eval_shape(agent.actor_step, state, batch_of(data, 0))
+    assert set(actor_metrics) <= set(windows.ACTOR_METRICS)
     state, update = agent.init(jax.random.PRNGKey(3)), jax.jit(agent.update)
     per_step = []
     for i in range(4):
@@ -315,18 +316,13 @@ def test_td3_bc_actor_metrics_average_over_actor_steps_only():
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *per_step)
     actor_steps = [m for m in per_step if float(m["policy_updated"]) == 1.0]
     assert len(actor_steps) == 2
-    # update_n's reduction, and the training loop's over a window of steps (rows first)
-    window = windows.add(windows.Window(), {k: np.asarray(v)[None] for k, v in
-                                            stacked.items()}, 4)
-    for reduced in (reduce_metrics(stacked, agent.FINITE),
-                    {k: v[0] for k, v in windows.means(window).items()}):
-        for name in ("td3bc_lambda", "actor_loss", "td3bc_bc_loss", "td3bc_q_pi"):
-            np.testing.assert_allclose(reduced[name],
-                                       np.mean([float(m[name]) for m in actor_steps]),
-                                       rtol=1e-5)
-        np.testing.assert_allclose(reduced["critic_loss"],
-                                   np.mean([float(m["critic_loss"]) for m in per_step]),
-                                   rtol=1e-5)
+    # the reduction of every record, over a window of these steps (rows first)
+    reduced = windows.reduce({k: np.asarray(v)[None] for k, v in stacked.items()}, 4)
+    for name in ("td3bc_lambda", "actor_loss", "td3bc_bc_loss", "td3bc_q_pi"):
+        np.testing.assert_allclose(reduced[name][0],
+                                   np.mean([float(m[name]) for m in actor_steps]), rtol=1e-5)
+    np.testing.assert_allclose(reduced["critic_loss"][0],
+                               np.mean([float(m["critic_loss"]) for m in per_step]), rtol=1e-5)
 
 
 # ------------------------------------------------------------------ IQL
@@ -427,9 +423,9 @@ def test_seeds_differ_only_through_their_key(algo):
              else getattr(state.hparams, name))
     np.testing.assert_allclose(swept, values, rtol=1e-6)
     runner = seeds.SeedRunner(agent, "per_seed")
-    placed = runner.put_data(on_device(data))
-    first, info = runner.update_n(state, placed, 3)
-    again, _ = runner.update_n(state, placed, 3)
+    state, placed = runner.place(state, on_device(data))
+    first, per_step = runner.chunk(state, placed, 3, 3)
+    again, _ = runner.chunk(state, placed, 3, 3)
     chex.assert_trees_all_equal(first, again)  # the same seeds: the same numbers
     assert int(first.step) == 3
     leaf = np.asarray(jax.tree.leaves(first.actor_params)[0])
@@ -438,8 +434,9 @@ def test_seeds_differ_only_through_their_key(algo):
     # it: row 1 again, now as row 0 of a run of two copies of it
     rows = np.array([1, 1])
     twice = jax.tree.map(lambda x: x[rows], state.replace(step=None)).replace(step=state.step)
-    twice, _ = runner.update_n(twice, placed, 3)
+    twice, _ = runner.chunk(twice, placed, 3, 3)
     chex.assert_trees_all_equal(seeds.unstack(first, 1), seeds.unstack(twice, 0))
+    info = windows.reduce(per_step, 3)
     for metric, value in info.items():
         chex.assert_shape(np.asarray(value), (2,))
         assert np.all(np.isfinite(value)), metric
@@ -521,7 +518,7 @@ def test_transforms_off_leave_the_mimoq_family_bit_identical(algo):
 
 @pytest.mark.parametrize("algo", ["sac_n", "cql"])
 def test_reward_scaling_reaches_a_mimoq_family_agent(algo):
-    # With normalize_rewards on, a MIMOQ subclass's update is, op for op, its plain
+    # With normalize_rewards on, a SAC-family agent's update is, op for op, its plain
     # update of the batch whose rewards were scaled by hand.
     data = episodes()
     cfg = dataclasses.replace(config(algo), cql_num_actions=2)

@@ -1,4 +1,4 @@
-"""Tests of the benchmark machinery (``mimoq_jax.benchmarking``) and one smoke run of
+"""Tests of the benchmark machinery (``experiments.benchmarking``) and one smoke run of
 ``python -m experiments.benchmark``.
 
 No timing is asserted (the figures of a shared machine mean nothing in a test); what is
@@ -19,16 +19,16 @@ import jax
 import numpy as np
 import pytest
 
-from mimoq_jax import profiling, seeds as seeds_lib
-from mimoq_jax.agent import MIMOQ
-from mimoq_jax.benchmarking import resolve
-from mimoq_jax.benchmarking.end_to_end import overall_rate
-from mimoq_jax.benchmarking.fixtures import synthetic_data
-from mimoq_jax.benchmarking.report import format_report, to_jsonable
-from mimoq_jax.benchmarking.seed_candidates import lax_map_update_n
-from mimoq_jax.benchmarking.sections import argmin_speedup_bound
-from mimoq_jax.benchmarking.table3 import paper_ratios
-from mimoq_jax.benchmarking.targets import evaluate_targets
+from experiments.benchmarking import profiling, resolve
+from experiments.benchmarking.end_to_end import overall_rate
+from experiments.benchmarking.fixtures import ALGO_OF_CRITIC, synthetic_data
+from experiments.benchmarking.report import format_report, to_jsonable
+from experiments.benchmarking.seed_candidates import lax_map_chunk
+from experiments.benchmarking.sections import argmin_speedup_bound
+from experiments.benchmarking.table3 import paper_ratios
+from experiments.benchmarking.targets import evaluate_targets
+from mimoq_jax import seeds as seeds_lib
+from mimoq_jax.algorithms import make_agent
 from mimoq_jax.config import Config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,12 +51,12 @@ def test_resolve_fills_defaults_and_keeps_overrides():
 def test_lax_map_candidate_equals_vmapped_seeds():
     """The ``lax.map`` candidate runs each seed's un-vmapped update: same parameters and
     metrics as the vmapped path (so its timing is of the same work)."""
-    agent = MIMOQ(Config(num_members=2, hidden_dims=(8,), actor_hidden_dims=(8,),
-                         batch_size=8), 3, 2)
+    agent = make_agent(Config(num_members=2, hidden_dims=(8,), actor_hidden_dims=(8,),
+                              batch_size=8), 3, 2)
     data = synthetic_data(64, 3, 2)
     state = seeds_lib.init_seeds(agent, seeds_lib.seed_keys(0, 2))
-    mapped, m_mapped = lax_map_update_n(agent, 3)(state, data)
-    vmapped, m_vmapped = seeds_lib.vmapped_update_n(agent, 3)(state, data)
+    mapped, m_mapped = lax_map_chunk(agent, 3)(state, data, np.int32(3))
+    vmapped, m_vmapped = seeds_lib.vmapped_chunk(agent, 3)(state, data, np.int32(3))
     assert int(mapped.step) == int(vmapped.step) == 3
     jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b),
                                                          rtol=1e-4, atol=1e-5),
@@ -93,8 +93,8 @@ def test_to_jsonable():
 
 def test_critic_formula_is_the_networks_and_matches_the_parameters():
     for critic, k in (("mimo", 1), ("mimo", 5), ("ensemble", 3)):
-        agent = MIMOQ(Config(critic=critic, num_members=k, hidden_dims=(16, 8),
-                             actor_hidden_dims=(8,)), 4, 2)
+        agent = make_agent(Config(algo=ALGO_OF_CRITIC[critic], num_members=k,
+                                  hidden_dims=(16, 8), actor_hidden_dims=(8,)), 4, 2)
         params = jax.eval_shape(agent.init, jax.random.PRNGKey(0)).critic_params
         count = profiling.critic_param_formula(critic, profiling.layer_dims(6, (16, 8)), k)
         assert profiling.tree_size(params) == count

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from experiments import campaign_queue as cq
-from experiments import plot
-from mimoq_jax import records, results
+from experiments import plot, results
+from mimoq_jax import records
 from mimoq_jax.data import write_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]

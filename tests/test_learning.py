@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mimoq_jax.data.random_data import random_action_dataset
 from mimoq_jax.data import dataset_returns, normalized_score, write_d4rl
+from tests.random_data import random_action_dataset
 
 STEPS = int(os.environ.get("MIMOQ_LEARNING_STEPS", 15_000))
 

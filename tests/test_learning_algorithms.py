@@ -31,13 +31,15 @@ import jax
 import numpy as np
 import pytest
 
+from mimoq_jax import windows
 from mimoq_jax.algorithms import make_agent
+from mimoq_jax.chunks import masked_update_n
 from mimoq_jax.config import LR_DECAY_ALGOS, Config, preset_for
 from mimoq_jax.data import dataset_returns, load_d4rl, normalized_score
 from mimoq_jax.data.demo import demo_path
-from mimoq_jax.data.random_data import random_action_dataset
 from mimoq_jax.data.replay import to_device
 from mimoq_jax.evaluation import evaluate
+from tests.random_data import random_action_dataset
 
 STEPS = int(os.environ.get("MIMOQ_ALGO_STEPS", 10_000))
 DATA_SIZE = int(os.environ.get("MIMOQ_ALGO_DATA", 100_000))
@@ -99,11 +101,12 @@ def train_and_score(cfg: Config, host: dict) -> tuple[float, dict]:
     agent = make_agent(cfg, data["observations"].shape[1], data["actions"].shape[1], host)
     state = agent.init(jax.random.PRNGKey(0))
     chunk = min(CHUNK, STEPS)
-    run = jax.jit(lambda s: agent.update_n(s, data, chunk))
+    run = jax.jit(lambda s: masked_update_n(agent, s, data, chunk, chunk))
     start = time.time()
     for _ in range(STEPS // chunk):
-        state, info = run(state)
+        state, per_step = run(state)
     jax.block_until_ready(state)
+    info = windows.reduce({k: np.asarray(v)[None] for k, v in per_step.items()}, chunk)
     train_s = time.time() - start
     act = jax.jit(agent.act)
     result = evaluate(lambda obs: np.asarray(act(state.actor_params, obs[0]))[None],
@@ -113,6 +116,6 @@ def train_and_score(cfg: Config, host: dict) -> tuple[float, dict]:
               "train_seconds": round(train_s, 1), "ms_per_update": round(1e3 * train_s / STEPS, 2),
               "num_members": cfg.num_members,
               # the last chunk's metrics the agent has (BC: no critic)
-              **{f"final_{k}": float(info[k]) for k in ("critic_loss", "q_mean", "actor_loss")
+              **{f"final_{k}": float(info[k][0]) for k in ("critic_loss", "q_mean", "actor_loss")
                  if k in info}}
     return score, report

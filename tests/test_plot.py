@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import plot
-from mimoq_jax import results
+from experiments import plot, results
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = (1000, 2000, 3000)

@@ -19,9 +19,11 @@ import numpy as np
 import pytest
 
 from mimoq_jax import losses
+from mimoq_jax.agent import repeat_policy_actions
 from mimoq_jax.algorithms import make_agent
-from mimoq_jax.algorithms.base import repeat_policy_actions
+from mimoq_jax.algorithms.cql import sampled_actions
 from mimoq_jax.algorithms.pbrl import DECAY_EVERY
+from mimoq_jax.chunks import masked_update_n
 from mimoq_jax.config import Config, preset_for
 from mimoq_jax.networks import sample_action, tile_members
 
@@ -131,7 +133,8 @@ def test_edac_diversity_term_reaches_the_critic_gradient():
     update = jax.jit(agent.update)
     outs = {}
     for eta in (0.0, 5.0):
-        state = base.replace(hparams=base.hparams.replace(eta=jnp.float32(eta)))
+        own = base.hparams.own.replace(eta=jnp.float32(eta))
+        state = base.replace(hparams=base.hparams.replace(own=own))
         outs[eta] = update(state, b)
     (s0, i0), (s5, i5) = outs[0.0], outs[5.0]
     np.testing.assert_allclose(float(i0["td_loss"]), float(i5["td_loss"]), rtol=1e-6)
@@ -157,9 +160,9 @@ def test_cql_pairs_each_state_with_its_own_sampled_actions():
     critic_key, _ = update_keys(state)
     target_key, sample_key = jax.random.split(critic_key)
     _, info = jax.jit(agent.update)(state, b)
-    actions, log_density = map(np.asarray, agent.sampled_actions(state, b, sample_key))
+    actions, log_density = map(np.asarray, sampled_actions(agent, state, b, sample_key))
     m = actions.shape[0]
-    c, hp = agent.config, state.hparams
+    hp = state.hparams.own
     temp, weight = float(hp.cql_temperature), float(hp.cql_alpha)
     penalty = np.zeros(2)
     for k in range(2):
@@ -196,7 +199,7 @@ def test_pbrl_critic_loss_pairs_states_actions_and_weights(step):
     critic_key, _ = update_keys(state)
     next_key, ood_key, ood_next_key = jax.random.split(critic_key, 3)
     _, info = jax.jit(agent.update)(state, b)
-    c, hp, n = agent.config, state.hparams, agent.config.pbrl_num_ood_actions
+    c, hp, n = agent.config, state.hparams.own, agent.config.pbrl_num_ood_actions
 
     # beta_ood by hand: linear 5 -> 1 over the warm-up, then / 1.01 per 1000 steps, floor.
     if step < c.pbrl_ood_warmup_steps:
@@ -246,7 +249,7 @@ def test_beta_q_scaled_weight_is_beta_times_mean_abs_min_q_exactly():
     state = state.replace(hparams=state.hparams.replace(beta=jnp.float32(0.7)),
                           step=jnp.zeros((), jnp.int32))  # an actor step is due
     critic_key, actor_key = update_keys(state)
-    after_critic, _ = agent._critic_step(state, b, critic_key)
+    after_critic, _ = agent.algorithm.critic_step(agent, state, b, critic_key)
     _, info = jax.jit(agent.update)(state, b)
     mean, log_std = agent.actor.apply(state.actor_params, b["observations"])
     act_pi, _ = sample_action(actor_key, mean, log_std)
@@ -271,7 +274,7 @@ def test_the_key_alone_makes_two_runs_differ(algo):
     base = agent.init(jax.random.PRNGKey(0))
     other = base.replace(key=jax.random.PRNGKey(1))
     data = {k: jnp.concatenate([batch(s)[k] for s in range(4)]) for k in batch(0)}
-    run = jax.jit(lambda s: agent.update_n(s, data, 3)[0])
+    run = jax.jit(lambda s: masked_update_n(agent, s, data, 3, 3)[0])
     a, a_again, b_ = run(base), run(base), run(other)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(a_again)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

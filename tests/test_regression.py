@@ -1,4 +1,4 @@
-"""Tests for the toy 1-D regression: mimoq_jax.regression and experiments.regression."""
+"""Tests for the toy 1-D regression: experiments.regression_toy and experiments.regression."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mimoq_jax import regression
+from experiments import regression_toy as regression
 from mimoq_jax.networks import tile_members
 
 ROOT = Path(__file__).resolve().parents[1]

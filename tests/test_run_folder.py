@@ -10,12 +10,10 @@ import time
 import zipfile
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from mimoq_jax import chunks, records, strict_json, windows
-from mimoq_jax.agent import reduce_metrics
 from mimoq_jax.algorithms import make_agent
 from mimoq_jax.config import Config
 from mimoq_jax.data import open_dataset
@@ -176,12 +174,14 @@ def test_window_sums_in_step_order_for_any_cut():
         got = cut(lengths)
         for k in whole:  # bit-identical, not merely close
             np.testing.assert_array_equal(got[k], whole[k], err_msg=k)
-    # ... and the reduction is update_n's (agent.reduce_metrics) for each row
+    # ... and it is a mean, a max, and for an actor metric a mean over the actor's steps
+    ran = per_step["policy_updated"] == 1
     for row in range(rows):
-        ref = reduce_metrics({k: jnp.asarray(v[row]) for k, v in per_step.items()
-                              if k != "nonfinite"})
-        for k in ("critic_loss", "q_abs_max", "actor_loss"):
-            np.testing.assert_allclose(whole[k][row], ref[k], rtol=1e-5, err_msg=k)
+        np.testing.assert_allclose(whole["critic_loss"][row],
+                                   per_step["critic_loss"][row].mean(), rtol=1e-5)
+        np.testing.assert_allclose(whole["q_abs_max"][row], per_step["q_abs_max"][row].max())
+        np.testing.assert_allclose(whole["actor_loss"][row],
+                                   per_step["actor_loss"][row][ran[row]].mean(), rtol=1e-5)
     np.testing.assert_allclose(whole["q_heads"], per_step["q_heads"].mean(1), rtol=1e-5)
     np.testing.assert_array_equal(whole["nonfinite"], per_step["nonfinite"].sum(1))
     # through a checkpoint's arrays and back

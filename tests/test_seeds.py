@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mimoq_jax.seeds import init_seeds, seed_keys, state_axes, vmapped_act, vmapped_update_n
-from tests.test_agent import ACT, AGENT, DEFAULT_LR, INIT, N_STEPS, OBS, UPDATE_N, make_data
+from mimoq_jax.seeds import init_seeds, seed_keys, state_axes, vmapped_act, vmapped_chunk
+from tests.test_agent import ACT, AGENT, CHUNK, DEFAULT_LR, INIT, N_STEPS, OBS, make_data
 
 S = 3
 SHARDED_SCRIPT = pathlib.Path(__file__).with_name("sharded_seeds_check.py")
@@ -54,12 +54,13 @@ BETAS = np.array([0.0, 0.0, 1.0], np.float32)
 
 @pytest.fixture(scope="module")
 def seeded(sharded_run, keys):
-    """Initial seeded state (kept on the host: the vmapped update donates its input), and the
-    result of ``N_STEPS`` vmapped updates on one shared dataset."""
+    """Initial seeded state (kept on the host), and the result of a vmapped chunk of
+    ``N_STEPS`` updates on one shared dataset (every step's metrics, ``(S, N_STEPS)``)."""
     state = init_seeds(AGENT, keys, beta=BETAS)
     host = jax.tree.map(np.asarray, state)
     data = make_data(seed=20)
-    out, info = vmapped_update_n(AGENT, N_STEPS)(jax.tree.map(jnp.asarray, host), data)
+    out, info = vmapped_chunk(AGENT, N_STEPS)(jax.tree.map(jnp.asarray, host), data,
+                                              np.int32(N_STEPS))
     return host, data, out, info
 
 
@@ -78,7 +79,7 @@ def test_seeded_state_axes(seeded):
         np.testing.assert_array_equal(np.asarray(state.hparams.beta), BETAS)
     assert int(out.step) == N_STEPS
     for value in info.values():
-        chex.assert_shape(value, (S,))
+        chex.assert_shape(value, (S, N_STEPS))
     chex.assert_tree_all_finite(info)
     axes = state_axes(host)
     assert axes.step is None and set(jax.tree.leaves(axes)) == {0}
@@ -93,10 +94,10 @@ def test_init_seeds_matches_single_seed_init(seeded, keys):
         chex.assert_trees_all_close(_seed(host, i), single, rtol=1e-6, atol=0)
 
 
-def test_vmapped_update_n_equals_separate_runs(seeded):
+def test_vmapped_chunk_equals_separate_runs(seeded):
     host, data, out, info = seeded
     for i in range(S):
-        single_state, single_info = UPDATE_N(_seed(host, i), data, N_STEPS)
+        single_state, single_info = CHUNK(_seed(host, i), data)
         chex.assert_trees_all_close(_seed(out, i), single_state, rtol=1e-5, atol=1e-6)
         chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], info), single_info,
                                     rtol=1e-5, atol=1e-6)

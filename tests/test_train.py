@@ -21,9 +21,9 @@ import numpy as np
 
 from mimoq_jax import strict_json
 from mimoq_jax.config import Config
-from mimoq_jax.data.random_data import random_action_dataset
 from mimoq_jax.run import RunFolder, default_folder
 from tests.conftest import REPO, TINY, run_train
+from tests.random_data import random_action_dataset
 
 DRIVER = r"""
 import contextlib, importlib, io, json, sys
@@ -123,6 +123,7 @@ def test_bad_input_is_one_line_and_no_traceback(hopper_file, tmp_path):
                     "--sweep_K: expected"),
         "K_and_sweep_K": ([*data, "--sweep_K=2,3"], "--K and --sweep_K: give one"),
         "sweep_other_algo": ([*data, "--sweep_eta=0,1"], "--algo=mimoq has no eta"),
+        "critic": ([*data, "--critic=ensemble"], "unknown command line flag 'critic'"),
         "steps": ([*data, "--steps=0"], "--steps must be >= 1"),
         "out_file": ([*data, f"--out={blocker}"], "is a file"),
         "out_under_file": ([*data, f"--out={blocker / 'run'}"], "a_file"),
@@ -156,8 +157,7 @@ def test_bad_input_is_one_line_and_no_traceback(hopper_file, tmp_path):
 
 
 def test_every_config_field_is_a_flag_with_its_default():
-    cases = [["PROBE"], ["PROBE", "--no_entropy_bonus", "--log_std_min=-4",
-                         "--critic=ensemble"]]
+    cases = [["PROBE"], ["PROBE", "--no_entropy_bonus", "--log_std_min=-4"]]
     default, given = run_many(cases)
     for field in dataclasses.fields(Config):
         assert field.name in default["config"], field.name

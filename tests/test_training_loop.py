@@ -216,24 +216,23 @@ def test_choose_chunk_size_fits_the_target():
     assert chunks.choose_chunk_size(10.0, 2.0) == chunks.CHUNK_SIZES[0]
 
 
-def test_masked_chunk_steps_reduce_like_update_n():
-    """A chunk's per-step metrics, summed over a window, are what ``update_n`` reports for
-    the same steps, and the steps past ``n_active`` leave the state alone."""
-    from mimoq_jax import windows
-    from mimoq_jax.data.random_data import random_action_dataset
+def test_a_chunk_runs_its_first_n_active_steps_only():
+    """``n_active`` of a larger executable's steps are those steps of a chunk of exactly
+    that size, bit for bit; the steps past it leave the state alone and report zeros."""
+    from tests.random_data import random_action_dataset
     from mimoq_jax.data.replay import to_device
     a = agent()
     data = to_device(random_action_dataset("Hopper-v5", 200, seed=0))
     state = a.init(jax.random.PRNGKey(0))
-    want_state, want = jax.jit(lambda s: a.update_n(s, data, 5))(state)
-    got_state, per_step = jax.jit(lambda s: chunks.MaskedChunks(a).update_n(
-        s, (data, np.int32(5)), 8))(state)
+    want_state, want = jax.jit(lambda s: chunks.masked_update_n(
+        a, s, data, np.int32(5), 5))(state)
+    got_state, per_step = jax.jit(lambda s: chunks.masked_update_n(
+        a, s, data, np.int32(5), 8))(state)
     jax.tree.map(np.testing.assert_array_equal, got_state, want_state)
-    rows = {k: np.asarray(v)[None] for k, v in per_step.items()}  # one row
-    got = windows.means(windows.add(windows.Window(), rows, 5))
-    assert got.keys() == want.keys()
+    assert per_step.keys() == want.keys() and "nonfinite" in want
     for k in want:
-        np.testing.assert_allclose(got[k][0], want[k], rtol=1e-5, atol=1e-7, err_msg=k)
+        np.testing.assert_array_equal(per_step[k][:5], want[k], err_msg=k)
+        np.testing.assert_array_equal(per_step[k][5:], 0.0, err_msg=k)
 
 
 def test_divergence_marks_rows_once():

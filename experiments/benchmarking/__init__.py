@@ -1,7 +1,7 @@
 """The benchmark's machinery: settings, clocks, the comparisons and their report.
 
 ``run(settings)`` measures every requested section and returns one results dict (what the
-JSON holds); ``report.format_report`` prints it and ``report.write_plot`` draws it. The
+JSON holds); ``report.format_report`` prints it and ``plot.write_plot`` draws it. The
 program ``experiments.benchmark`` only turns flags into ``Settings``.
 
 Every throughput figure goes through the functions the training loop calls: a state from
@@ -9,7 +9,7 @@ Every throughput figure goes through the functions the training loop calls: a st
 real size, and the vmapped diagnostics.
 """
 
-from mimoq_jax.benchmarking.runner import run
-from mimoq_jax.benchmarking.settings import SECTIONS, Settings, resolve
+from experiments.benchmarking.runner import run
+from experiments.benchmarking.settings import SECTIONS, Settings, resolve
 
 __all__ = ["SECTIONS", "Settings", "resolve", "run"]

@@ -9,10 +9,10 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from mimoq_jax import profiling
-from mimoq_jax.benchmarking.fixtures import variant_config
-from mimoq_jax.benchmarking.settings import VARIANTS, Settings
-from mimoq_jax.benchmarking.timing import log
+from experiments.benchmarking import profiling
+from experiments.benchmarking.fixtures import variant_config
+from experiments.benchmarking.settings import VARIANTS, Settings
+from experiments.benchmarking.timing import log
 from mimoq_jax.config import Config
 
 # (config, host data, run folder, steps, steps per chunk) -> updates/s of each chunk the

@@ -10,10 +10,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mimoq_jax import profiling, seeds as seeds_lib
-from mimoq_jax.benchmarking.settings import Settings
-from mimoq_jax.benchmarking.timing import Runner, timed_compile
-from mimoq_jax.chunks import MaskedChunks
+from experiments.benchmarking import profiling
+from experiments.benchmarking.settings import Settings
+from experiments.benchmarking.timing import Runner, timed_compile
+from mimoq_jax import seeds as seeds_lib
+from mimoq_jax.algorithms import make_agent
+from mimoq_jax.chunks import masked_update_n
 from mimoq_jax.config import Config
 from mimoq_jax.data.replay import BATCH_KEYS
 
@@ -41,14 +43,13 @@ def with_episodes(data: dict[str, jax.Array], length: int = 1000) -> dict[str, n
 
 
 def build_agent(config: Config, obs_dim: int, act_dim: int, data: dict | None = None):
-    """The agent a config names, through the algorithm registry where there is one;
-    ``data`` (a transition dict with ``timeouts``) for the transforms it switches on."""
-    try:
-        from mimoq_jax.algorithms import make_agent
-    except ImportError:  # only MIMO-Q (and its ensemble critic) exists
-        from mimoq_jax.agent import MIMOQ
-        return MIMOQ(config, obs_dim, act_dim)
+    """The agent a config names, through the algorithm registry; ``data`` (a transition
+    dict with ``timeouts``) for the transforms it switches on."""
     return make_agent(config, obs_dim, act_dim, data)
+
+
+# The algorithm of each critic a variant names: MIMO-Q's rank-one critic, SAC-N's ensemble.
+ALGO_OF_CRITIC = {"mimo": "mimoq", "ensemble": "sac_n"}
 
 
 def variant_config(settings: Settings, critic: str, batching: str, k: int,
@@ -56,7 +57,7 @@ def variant_config(settings: Settings, critic: str, batching: str, k: int,
     """The config of one benchmark variant (``split`` rounds B to a multiple of K)."""
     batch = (profiling.split_batch_size(settings.batch_size, k) if batching == "split"
              else settings.batch_size)
-    return Config(critic=critic, num_members=k, batching=batching, batch_size=batch,
+    return Config(algo=ALGO_OF_CRITIC[critic], num_members=k, batching=batching, batch_size=batch,
                   hidden_dims=settings.hidden, actor_hidden_dims=settings.hidden,
                   policy_freq=settings.policy_freq, **overrides)
 
@@ -74,61 +75,48 @@ def fresh_state(agent, seed: int = 0):
 
 class TrainPath:
     """The training loop's update path for S seeds of one agent: ``init_seeds``, a
-    ``SeedRunner`` over the loop's chunk executable (``chunks.MaskedChunks``: a chunk of
-    ``n`` steps runs ``n`` single-step ``update_n`` calls inside one scan), the backend's
-    default seed strategy unless given, its placed copy of the dataset, and after every
-    call the vmapped diagnostics on a fixed batch.
+    ``SeedRunner`` running the loop's chunk (``chunks.masked_update_n``) with the backend's
+    default seed strategy unless given, its placed copy of the dataset (``placed``: one
+    already placed for that strategy, shared), and after every call the vmapped
+    diagnostics on a fixed batch.
 
     ``analyse(n)`` compiles the executable the runner will use, for XLA's cost and memory
     analysis (with the benchmark's compilation cache the runner then loads it)."""
 
     def __init__(self, agent, data: dict, num_seeds: int = 1, strategy: str = "auto",
-                 devices: list | None = None, placed: Any = None, diag_batch: int = 256,
-                 shard: bool = False):
+                 devices: list | None = None, placed: Any = None, diag_batch: int = 256):
         self.agent, self.num_seeds = agent, num_seeds
-        self.chunked = MaskedChunks(agent)
-        self.runner = seeds_lib.SeedRunner(self.chunked, strategy, devices)
+        self.runner = seeds_lib.SeedRunner(agent, strategy, devices)
         self.keys = seeds_lib.seed_keys(0, num_seeds)
-        self.state = seeds_lib.init_seeds(agent, self.keys)
-        if shard:  # the seed axis sharded over the devices, as the loop does on a mesh
-            mesh = seeds_lib.seed_mesh(self.runner.devices)
-            self.state = seeds_lib.shard_seeds(self.state, mesh)
-            placed = seeds_lib.replicate(data, mesh)
-        self.placed = placed if placed is not None else self.runner.put_data(data)
-        local = self.placed[0] if self.runner.strategy == "per_seed" else self.placed
+        state = seeds_lib.init_seeds(agent, self.keys)
+        # As the loop places them (the seed axis sharded when several devices share it).
+        self.state, self.placed = ((state, placed) if placed is not None
+                                   else self.runner.place(state, data))
+        local = self.runner.first_copy(self.placed)
         rows = np.random.default_rng(0).choice(data["rewards"].shape[0],
                                                min(diag_batch, data["rewards"].shape[0]),
                                                replace=False)
         self.diag_batch = {k: v[rows] for k, v in local.items()}
         self.diagnostics = seeds_lib.vmapped_diagnostics(agent)
 
-    def call_data(self, num_steps: int) -> Any:
-        """The data argument of a chunk of ``num_steps`` active steps, as the loop passes
-        it: ``(data, n)`` (one per device for ``per_seed``)."""
+    def analyse(self, num_steps: int) -> tuple[Any, Any, float, float]:
+        """``(lowered, compiled, lower_s, compile_s)`` of one chunk call of the runner's:
+        the un-vmapped per-seed function on its first device, or the vmapped one."""
         n = np.int32(num_steps)
         if self.runner.strategy == "per_seed":
-            return [(d, n) for d in self.placed]
-        return (self.placed, n)
-
-    def analyse(self, num_steps: int) -> tuple[Any, Any, float, float]:
-        """``(lowered, compiled, lower_s, compile_s)`` of one ``update_n`` call of the
-        runner's: the un-vmapped per-seed function on its first device, or the vmapped one."""
-        data = self.call_data(num_steps)
-        if self.runner.strategy == "per_seed":
-            fn = jax.jit(lambda s, d: self.chunked.update_n(s, d, num_steps))
+            fn = jax.jit(lambda s, d, n: masked_update_n(self.agent, s, d, n, num_steps))
             row = jax.device_put(seeds_lib.unstack(self.state, 0), self.runner.devices[0])
-            return timed_compile(fn, row, data[0])
-        return timed_compile(seeds_lib.vmapped_update_n(self.chunked, num_steps),
-                             self.state, data)
+            return timed_compile(fn, row, self.placed[0], n)
+        return timed_compile(seeds_lib.vmapped_chunk(self.agent, num_steps), self.state,
+                             self.placed, n)
 
     def runner_of(self, name: str, num_steps: int, diagnostics: bool = True) -> Runner:
         """``num_steps`` updates of every seed per call (``units`` = updates summed over
         seeds), then the diagnostics, as the training loop does after each chunk."""
-        holder, data = [self.state], self.call_data(num_steps)
+        holder = [self.state]
 
         def call():
-            state, metrics = self.runner.update_n(holder[0], data, num_steps)
-            jax.device_get(metrics)
+            state, _ = self.runner.chunk(holder[0], self.placed, num_steps, num_steps)
             if diagnostics:
                 jax.device_get(self.diagnostics(state, self.diag_batch, self.keys))
             holder[0] = jax.block_until_ready(state)

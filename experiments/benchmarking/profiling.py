@@ -1,6 +1,6 @@
 """Pure helpers for measuring cost: repeat statistics, XLA cost / memory analysis, parameter
 bytes against their closed forms, and the split batch size. No timing, no I/O: the clocks
-are ``mimoq_jax.benchmarking``'s, the files the benchmark program's.
+are ``timing``'s, the files the benchmark program's.
 """
 
 from __future__ import annotations

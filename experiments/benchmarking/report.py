@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from mimoq_jax.benchmarking.seed_candidates import CANDIDATES
+from experiments.benchmarking.seed_candidates import CANDIDATES
 
 
 def _fmt(value, spec=".2f", missing="-"):

@@ -9,16 +9,15 @@ from typing import Any
 import jax
 import numpy as np
 
-from mimoq_jax import profiling
-from mimoq_jax.benchmarking import sections
-from mimoq_jax.benchmarking.end_to_end import TrainLoop, run_end_to_end
-from mimoq_jax.benchmarking.fixtures import synthetic_data
-from mimoq_jax.benchmarking.seed_candidates import run_seeds
-from mimoq_jax.benchmarking.settings import Settings
-from mimoq_jax.benchmarking.table3 import run_algorithms
-from mimoq_jax.benchmarking.targets import evaluate_targets
-from mimoq_jax.benchmarking.timing import (load_average, log, platform_info,
-                                           shared_compilation_cache)
+from experiments.benchmarking import profiling, sections
+from experiments.benchmarking.end_to_end import TrainLoop, run_end_to_end
+from experiments.benchmarking.fixtures import synthetic_data
+from experiments.benchmarking.seed_candidates import run_seeds
+from experiments.benchmarking.settings import Settings
+from experiments.benchmarking.table3 import run_algorithms
+from experiments.benchmarking.targets import evaluate_targets
+from experiments.benchmarking.timing import (load_average, log, platform_info,
+                                             shared_compilation_cache)
 
 
 def run(settings: Settings, train_loop: TrainLoop | None = None) -> dict[str, Any]:

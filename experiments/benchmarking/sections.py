@@ -9,12 +9,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mimoq_jax import profiling
-from mimoq_jax.benchmarking.fixtures import (TrainPath, build_agent, fresh_state,
-                                             variant_config)
-from mimoq_jax.benchmarking.settings import VARIANTS, Settings
-from mimoq_jax.benchmarking.timing import (Runner, chain, log, measure, ms_summary,
-                                           rate_summary, timed_compile)
+from experiments.benchmarking import profiling
+from experiments.benchmarking.fixtures import (TrainPath, build_agent, fresh_state,
+                                               variant_config)
+from experiments.benchmarking.settings import VARIANTS, Settings
+from experiments.benchmarking.timing import (Runner, chain, log, measure, ms_summary,
+                                             rate_summary, timed_compile)
+from mimoq_jax.chunks import masked_update_n
 from mimoq_jax.data.replay import sample_batch
 from mimoq_jax.networks import make_critic, split_members, tile_members
 
@@ -37,7 +38,7 @@ def memory_entry(path: TrainPath, compiled: Any, critic: str, settings: Settings
             "formula_param_bytes": formula * itemsize,
             "matches_formula": param_bytes == formula * itemsize,
             "xla": profiling.memory_of(compiled),
-            "xla_of": f"one seed's update_n over {num_steps} updates"}
+            "xla_of": f"one seed's chunk of {num_steps} updates"}
 
 
 def run_throughput(settings: Settings, data: dict) -> list[dict[str, Any]]:
@@ -51,7 +52,7 @@ def run_throughput(settings: Settings, data: dict) -> list[dict[str, Any]]:
             placed = path.placed
             lowered, compiled, lower_s, compile_s = path.analyse(settings.chunk)
             batch = sample_batch(jax.random.PRNGKey(1), data, agent.config.batch_size)
-            actor = jax.jit(agent._actor_step).lower(fresh_state(agent), batch,
+            actor = jax.jit(agent.actor_step).lower(fresh_state(agent), batch,
                                                      jax.random.PRNGKey(2))
             update_flops, actor_flops = profiling.flops_of(lowered), profiling.flops_of(actor)
             entries.append({
@@ -168,7 +169,7 @@ def run_argmin(settings: Settings, data: dict) -> list[dict[str, Any]]:
             keys = jax.random.split(jax.random.PRNGKey(2), settings.chunk)
 
             def steps(state, batch, keys, agent=agent):
-                return jax.lax.scan(lambda s, key: (agent._actor_step(s, batch, key)[0], None),
+                return jax.lax.scan(lambda s, key: (agent.actor_step(s, batch, key)[0], None),
                                     state, keys)
 
             state = fresh_state(agent)
@@ -198,12 +199,12 @@ def argmin_speedup_bound(num_members: int) -> float:
 
 
 def run_dispatch(settings: Settings, data: dict) -> dict[str, Any]:
-    """One ``update_n`` call of D updates against D Python-level calls of a jitted
-    ``update_n`` of one update (the same sample-then-update step), waited for at the end."""
+    """One chunk call of D updates against D Python-level calls of a jitted chunk of one
+    update (the same sample-then-update step), waited for at the end."""
     k, d = settings.dispatch_k, settings.dispatch_steps
     agent = variant_agent(settings, "mimo", "tile", k)
-    scan = jax.jit(lambda s, data: agent.update_n(s, data, d))
-    one = jax.jit(lambda s, data: agent.update_n(s, data, 1))
+    scan = jax.jit(lambda s, data: masked_update_n(agent, s, data, d, d))
+    one = jax.jit(lambda s, data: masked_update_n(agent, s, data, 1, 1))
     _, compiled_scan, _, scan_compile_s = timed_compile(scan, fresh_state(agent), data)
     _, compiled_one, _, one_compile_s = timed_compile(one, fresh_state(agent), data)
     holder = [fresh_state(agent, 1)]

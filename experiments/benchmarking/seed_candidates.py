@@ -6,11 +6,13 @@ from __future__ import annotations
 from typing import Any
 
 import jax
+import numpy as np
 
-from mimoq_jax import profiling
-from mimoq_jax.benchmarking.fixtures import TrainPath
-from mimoq_jax.benchmarking.settings import Settings
-from mimoq_jax.benchmarking.timing import Runner, chain, log, measure, rate_summary
+from experiments.benchmarking import profiling
+from experiments.benchmarking.fixtures import TrainPath
+from experiments.benchmarking.settings import Settings
+from experiments.benchmarking.timing import Runner, chain, log, measure, rate_summary
+from mimoq_jax.chunks import masked_update_n
 
 # name -> what it is (the seed axis is vmapped, mapped, or left to separate calls)
 CANDIDATES = {
@@ -23,20 +25,20 @@ CANDIDATES = {
 }
 
 
-def lax_map_update_n(agent, num_steps: int):
-    """``update_n`` of every seed as a ``lax.map`` over the seed axis: each seed's body is
-    the un-vmapped ``agent.update_n`` (plain GEMMs), one seed after another in one call.
-    ``agent`` is anything with ``update_n(state, data, n)`` (the loop's chunked agent)."""
+def lax_map_chunk(agent, size: int):
+    """The loop's chunk of every seed as a ``lax.map`` over the seed axis: each seed's body
+    is the un-vmapped ``chunks.masked_update_n`` (plain GEMMs), one seed after another in
+    one call: ``fn(state, data, n_active)``."""
 
-    def fn(state, data):
+    def fn(state, data, n_active):
         step = state.step
 
         def one(row):
-            new, metrics = agent.update_n(row.replace(step=step), data, num_steps)
+            new, metrics = masked_update_n(agent, row.replace(step=step), data, n_active, size)
             return new.replace(step=None), metrics
 
         rows, metrics = jax.lax.map(one, state.replace(step=None))
-        return rows.replace(step=step + num_steps), metrics
+        return rows.replace(step=step + n_active), metrics
 
     return jax.jit(fn)
 
@@ -56,12 +58,12 @@ def _candidate(name: str, agent, data: dict, num_seeds: int, n: int, devices: li
     if name == "sharded_vmap_all":
         if len(devices) < 2 or num_seeds % len(devices):
             return None
-        return TrainPath(agent, data, num_seeds, "vmap", devices, shard=True).runner_of(
+        return TrainPath(agent, data, num_seeds, "vmap", devices).runner_of(
             name, n, diagnostics=False)
     if name == "lax_map_1dev":
         path = TrainPath(agent, data, num_seeds, "vmap", one, placed["one"])
-        return Runner(name, chain(lax_map_update_n(path.chunked, n), path.state,
-                                  path.call_data(n)), n * num_seeds)
+        return Runner(name, chain(lax_map_chunk(agent, n), path.state, path.placed,
+                                  np.int32(n)), n * num_seeds)
     raise ValueError(f"unknown seed candidate {name!r}")
 
 

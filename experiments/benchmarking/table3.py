@@ -5,12 +5,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from mimoq_jax import profiling
-from mimoq_jax.benchmarking.fixtures import (TrainPath, build_agent, synthetic_data,
-                                             with_episodes)
-from mimoq_jax.benchmarking.settings import Settings
-from mimoq_jax.benchmarking.timing import log, measure, ms_summary
-from mimoq_jax.config import Config
+from experiments.benchmarking import profiling
+from experiments.benchmarking.fixtures import (TrainPath, build_agent, synthetic_data,
+                                               with_episodes)
+from experiments.benchmarking.settings import Settings
+from experiments.benchmarking.timing import log, measure, ms_summary
+from mimoq_jax.config import ALGORITHMS, Config, preset_for
 
 # Observation / action sizes of the two environments Table 3 is redrawn for.
 SHAPES = {"halfcheetah": (17, 6), "hopper": (11, 3)}
@@ -23,26 +23,14 @@ PAPER_DATASET = "medium"
 
 
 def available_algorithms() -> tuple[str, ...]:
-    """Every algorithm the registry knows (MIMO-Q first), or MIMO-Q and SAC-N without one."""
-    try:
-        from mimoq_jax.algorithms import ALGORITHMS
-    except ImportError:
-        return ("mimoq", "sac_n")
+    """Every algorithm the registry knows, MIMO-Q first."""
     return tuple(sorted(ALGORITHMS, key=lambda a: (a != "mimoq", a)))
 
 
 def paper_config(algo: str, env: str, settings: Settings) -> Config:
     """``algo`` at its published settings on ``<env>-medium`` (the presets), at the
     benchmark's batch size and network widths."""
-    try:
-        from mimoq_jax.config import preset_for
-        preset = preset_for(algo, PAPER_DATASET, env)
-    except (ImportError, TypeError):  # presets without algorithms: MIMO-Q / SAC-N only
-        preset = {"num_members": 10}
-        if algo == "sac_n":
-            return Config(critic="ensemble", batch_size=settings.batch_size,
-                          hidden_dims=settings.hidden, actor_hidden_dims=settings.hidden,
-                          **preset)
+    preset = preset_for(algo, PAPER_DATASET, env)
     # The benchmark's sizes win over a preset's own (TD3-BC's and IQL's 2 x 256, batch 256).
     return Config(algo=algo, **{**preset, "batch_size": settings.batch_size,
                                 "hidden_dims": settings.hidden,

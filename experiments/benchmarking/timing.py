@@ -14,7 +14,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import jax
 
-from mimoq_jax import profiling
+from experiments.benchmarking import profiling
 
 
 def log(message: str) -> None:

@@ -1,15 +1,15 @@
-"""The algorithms of the harness, as plug-ins with MIMO-Q's agent shape.
+"""The algorithms of the harness, one file each, behind one factory.
 
     agent = make_agent(config, obs_dim, act_dim, data)   # by config.algo
-    state = seeds.init_seeds(agent, keys, eta=np.array([...]))  # sweepable() names
+    state = seeds.init_seeds(agent, keys, eta=np.array([...]))  # sweepable(algo) names
 
-Every agent has ``init(key, **hparams)``, pure ``update(state, batch)``, ``update_n``,
-``act``, ``diagnostics``, a state whose ``step`` is the shared int32 scalar and whose
-``hparams`` leaf holds the algorithm's sweepable scalars, and the dataset's transforms
+Every agent has ``init(key, **hparams)``, a pure ``update(state, batch)``, ``act``,
+``diagnostics``, ``sweepable()``, a state whose ``step`` is the shared int32 scalar and whose
+``hparams`` leaf holds the sweepable scalars, and the dataset's transforms
 (``mimoq_jax.data.transforms``, per ``Config.normalize_states`` / ``normalize_rewards``).
-SAC-N, EDAC, CQL and PBRL are ``mimoq_jax.agent.MIMOQ`` subclasses (MIMO-Q's metric keys
-plus their own); BC, TD3-BC and IQL are standalone classes composed of
-``mimoq_jax.algorithms.common`` (their own metric keys: BC reports no critic metrics).
+MIMO-Q, SAC-N, EDAC, CQL and PBRL are one ``mimoq_jax.agent.SACAgent`` each running its
+own critic step (``SAC_FAMILY``); BC, TD3-BC and IQL are their own classes (``BASELINES``;
+BC reports no critic metrics).
 """
 
 from __future__ import annotations
@@ -18,37 +18,34 @@ from typing import Mapping, Union
 
 import numpy as np
 
-from mimoq_jax.algorithms.base import BASE_SWEEPABLE, MIMOQAgent, PluginAgent
+from mimoq_jax.agent import Algorithm, SACAgent
 from mimoq_jax.algorithms.bc import BC
 from mimoq_jax.algorithms.cql import CQL
 from mimoq_jax.algorithms.edac import EDAC
 from mimoq_jax.algorithms.iql import IQL
+from mimoq_jax.algorithms.mimoq import MIMOQ
 from mimoq_jax.algorithms.pbrl import PBRL
 from mimoq_jax.algorithms.td3_bc import TD3BC
 from mimoq_jax.config import ALGORITHMS, Config
 from mimoq_jax.data.transforms import data_stats
 
-Agent = Union[PluginAgent, BC, TD3BC, IQL]
+Agent = Union[SACAgent, BC, TD3BC, IQL]
 
-# One agent class per algorithm name; the names themselves are config.ALGORITHMS.
-AGENTS: dict[str, type[Agent]] = {
-    "mimoq": MIMOQAgent,  # rank-one MIMO critic
-    "sac_n": MIMOQAgent,  # the same agent with a naive ensemble (config.critic == "ensemble")
+# The algorithms that differ from MIMO-Q's update only in their critic step.
+SAC_FAMILY: dict[str, Algorithm] = {
+    "mimoq": MIMOQ,  # rank-one MIMO critic
+    "sac_n": MIMOQ,  # the same critic step on a naive ensemble (config.critic_of)
     "edac": EDAC,
     "cql": CQL,
     "pbrl": PBRL,
-    "bc": BC,
-    "td3_bc": TD3BC,
-    "iql": IQL,
 }
-assert set(AGENTS) == set(ALGORITHMS), "every Config.algo needs an agent class"
+BASELINES: dict[str, type] = {"bc": BC, "td3_bc": TD3BC, "iql": IQL}
+assert set(SAC_FAMILY) | set(BASELINES) == set(ALGORITHMS), "every Config.algo needs an agent"
 
 
-def agent_class(algo: str) -> type[Agent]:
-    """The agent class of ``algo`` (one of ``ALGORITHMS``)."""
-    if algo not in AGENTS:
+def _known(algo: str) -> None:
+    if algo not in ALGORITHMS:
         raise ValueError(f"unknown algo {algo!r}; known: {', '.join(ALGORITHMS)}")
-    return AGENTS[algo]
 
 
 def make_agent(config: Config, obs_dim: int, act_dim: int,
@@ -56,15 +53,20 @@ def make_agent(config: Config, obs_dim: int, act_dim: int,
     """The agent ``config.algo`` names, for observations ``(obs_dim,)`` and actions
     ``(act_dim,)``, owning the transforms its config switches on (``data_stats`` of
     ``data``, the transition dict it will train on: needed when one is on)."""
+    _known(config.algo)
     stats = data_stats(data, config.normalize_states, config.normalize_rewards)
-    return agent_class(config.algo)(config, obs_dim, act_dim, stats)
+    if config.algo in SAC_FAMILY:
+        return SACAgent(config, obs_dim, act_dim, SAC_FAMILY[config.algo], stats)
+    return BASELINES[config.algo](config, obs_dim, act_dim, stats)
 
 
 def sweepable(algo: str) -> tuple[str, ...]:
     """The scalars of ``algo`` a vmapped sweep may vary (keywords of its ``init``)."""
-    return agent_class(algo).sweepable()
+    _known(algo)
+    if algo in SAC_FAMILY:
+        return SAC_FAMILY[algo].sweepable()
+    return BASELINES[algo].sweepable()
 
 
-__all__ = ["ALGORITHMS", "AGENTS", "Agent", "BASE_SWEEPABLE", "BC", "CQL", "EDAC", "IQL",
-           "MIMOQAgent", "PBRL", "PluginAgent", "TD3BC", "agent_class", "make_agent",
-           "sweepable"]
+__all__ = ["ALGORITHMS", "Agent", "BASELINES", "BC", "CQL", "EDAC", "IQL", "MIMOQ", "PBRL",
+           "SAC_FAMILY", "TD3BC", "make_agent", "sweepable"]

@@ -30,10 +30,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mimoq_jax.agent import Metrics, Params, action_distance
-from mimoq_jax.algorithms.base import adam, check_sweepable
-from mimoq_jax.algorithms.common import (adam_step, behaviour_mse, check_config,
-                                         deterministic_act, hparams_leaf, pick, update_n)
+from mimoq_jax.agent import (Metrics, Params, action_distance, adam, adam_step,
+                             check_sweepable)
+from mimoq_jax.algorithms.common import (behaviour_mse, check_config, deterministic_act,
+                                         hparams_leaf, pick)
 from mimoq_jax.config import Config
 from mimoq_jax.data.transforms import DataStats
 from mimoq_jax.networks import DeterministicActor
@@ -66,7 +66,6 @@ class BC:
     FINITE: ClassVar[tuple[str, ...]] = ("actor_loss",)
 
     __post_init__ = check_config
-    update_n = update_n
     act = deterministic_act  # the policy is deterministic: a key changes nothing
 
     @classmethod

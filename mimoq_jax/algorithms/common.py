@@ -1,11 +1,10 @@
-"""What the standalone agents (BC, TD3-BC, IQL) are composed of.
+"""What BC, TD3-BC and IQL are made of beyond ``mimoq_jax.agent``'s pieces.
 
-They keep MIMO-Q's agent protocol -- ``init(key, **sweepable)``, a pure ``update(state,
-batch)``, ``update_n``, ``act(actor_params, obs, key=None)``, ``diagnostics`` and a
-``flax.struct`` state with ``actor_params``, ``key``, a shared int32 ``step`` and an
-``hparams`` leaf -- without MIMO-Q's class: each is a frozen dataclass of ``config``,
-shapes and the dataset's ``DataStats`` that calls these functions (and
-``mimoq_jax.agent.scan_updates`` for ``update_n``).
+Each is a frozen dataclass of ``config``, shapes and the dataset's ``DataStats`` with the
+agents' protocol -- ``init(key, **sweepable)``, a pure ``update(state, batch)``,
+``act(actor_params, obs, key=None)``, ``diagnostics`` and a ``flax.struct`` state with
+``actor_params``, ``key``, a shared int32 ``step`` and an ``hparams`` leaf -- built from
+these functions.
 """
 
 from __future__ import annotations
@@ -16,29 +15,17 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 
 from mimoq_jax import losses
-from mimoq_jax.agent import Metrics, scan_updates
-from mimoq_jax.algorithms.base import apply_critic_grads, as_f32, check_algo, critic_info
+from mimoq_jax.agent import Metrics, Params, apply_critic_grads, as_f32, check_algo, critic_info
 from mimoq_jax.config import Config
 from mimoq_jax.networks import tile_members
 
-Params = Any
-
 
 def check_config(agent: Any) -> None:
-    """A standalone agent's ``__post_init__``: its config valid and one of its ``ALGOS``."""
+    """A baseline's ``__post_init__``: its config valid and one of its ``ALGOS``."""
     agent.config.validate()
     check_algo(type(agent).__name__, agent.config, agent.ALGOS)
-
-
-def update_n(agent: Any, state: Any, data: dict, num_steps: int) -> tuple[Any, Metrics]:
-    """A standalone agent's ``update_n``: ``num_steps`` updates in one scan, each on a
-    batch sampled on device from ``data``; metrics reduced as MIMO-Q's, ``nonfinite``
-    counting the steps where one of the agent's ``FINITE`` metrics is not finite."""
-    return scan_updates(agent.update, state, data, num_steps, agent.config.batch_size,
-                        agent.FINITE)
 
 
 def deterministic_act(agent: Any, actor_params: Params, obs: jax.Array,
@@ -58,13 +45,6 @@ def pick(hparams: dict, config: Config, name: str) -> jax.Array:
 def hparams_leaf(cls: type, config: Config, hparams: dict) -> Any:
     """The ``flax.struct`` hparams ``cls`` of a fresh state, each field ``pick``ed."""
     return cls(**{f.name: pick(hparams, config, f.name) for f in dataclasses.fields(cls)})
-
-
-def adam_step(opt: optax.GradientTransformation, params: Params, grads: Params,
-              opt_state: optax.OptState) -> tuple[Params, optax.OptState]:
-    """One optimiser step: ``(new params, new optimiser state)``."""
-    updates, opt_state = opt.update(grads, opt_state)
-    return optax.apply_updates(params, updates), opt_state
 
 
 def behaviour_mse(policy_action: jax.Array, action: jax.Array) -> jax.Array:

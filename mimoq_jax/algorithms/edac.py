@@ -4,29 +4,26 @@ The critic loss adds ``eta * ES``, where ``ES`` is the mean over dataset pairs `
 ``1 / (K - 1) * sum_{i != j} cos(grad_a Q_i(s, a), grad_a Q_j(s, a))``: members whose
 action-gradients point the same way are pushed apart, so their disagreement (and with it
 the min-over-members penalty) grows quickly away from the data. Everything else -- min over
-K target heads, SAC temperature, actor on the min head -- is SAC-N, i.e. MIMO-Q's agent with
-an ensemble critic, beta = 0 and the actor every step (the presets set these).
+K target heads (``mimoq.min_target``), SAC temperature, actor on the min head -- is
+SAC-N: ``SACAgent`` with an ensemble critic, beta = 0 and the actor every step (the presets
+set these).
 """
 
 from __future__ import annotations
-
-import dataclasses
-from typing import ClassVar
 
 import flax.struct as struct
 import jax
 import jax.numpy as jnp
 
 from mimoq_jax import losses
-from mimoq_jax.agent import Metrics, TrainState
-from mimoq_jax.algorithms.base import PluginAgent, apply_critic_grads, critic_info
+from mimoq_jax.agent import (Algorithm, Metrics, SACAgent, TrainState, apply_critic_grads,
+                             critic_info)
+from mimoq_jax.algorithms.mimoq import min_target
 from mimoq_jax.networks import tile_members
 
 
 @struct.dataclass
 class EDACHParams:
-    beta: jax.Array
-    target_entropy: jax.Array
     eta: jax.Array
 
 
@@ -44,33 +41,29 @@ def gradient_similarity(grads: jax.Array, eps: float = 1e-12) -> jax.Array:
     return jnp.mean(off_diagonal) / (k - 1)
 
 
-@dataclasses.dataclass(frozen=True)
-class EDAC(PluginAgent):
-    """SAC-N + ``eta`` times the ensemble-gradient similarity (sweepable: ``eta``)."""
+def critic_step(agent: SACAgent, state: TrainState, batch: dict, key: jax.Array
+                ) -> tuple[TrainState, Metrics]:
+    """One Adam step of every head on SAC-N's loss ``+ eta * ES`` (sweepable: ``eta``)."""
+    k = agent.config.num_members
+    target = min_target(agent, state, batch, key)
+    obs = tile_members(batch["observations"], k)
+    act = tile_members(batch["actions"], k)
+    y = tile_members(target, k)
 
-    ALGOS: ClassVar[tuple[str, ...]] = ("edac",)
-    OWN_HPARAMS: ClassVar[tuple[str, ...]] = ("eta",)
-    HPARAMS: ClassVar[type] = EDACHParams
+    def loss_fn(critic_params):
+        # q (K, B) and its action-gradient (K, B, A) from one forward: member k only
+        # sees act[k], so the pullback of ones gives each member's own gradient.
+        q, pullback = jax.vjp(lambda a: agent.critic.apply(critic_params, obs, a), act)
+        (grad_a,) = pullback(jnp.ones_like(q))
+        td = losses.critic_loss(q, y)
+        similarity = gradient_similarity(grad_a)
+        return td + state.hparams.own.eta * similarity, (q, td, similarity)
 
-    def _critic_step(self, state: TrainState, batch: dict, key: jax.Array
-                     ) -> tuple[TrainState, Metrics]:
-        k = self.config.num_members
-        target = self.min_head_target(state, batch, key)
-        obs = tile_members(batch["observations"], k)
-        act = tile_members(batch["actions"], k)
-        y = tile_members(target, k)
+    (loss, (q, td, similarity)), grads = jax.value_and_grad(
+        loss_fn, has_aux=True)(state.critic_params)
+    state = apply_critic_grads(agent, state, grads)
+    return state, {**critic_info(loss, q, target), "td_loss": td,
+                   "edac_similarity": similarity}
 
-        def loss_fn(critic_params):
-            # q (K, B) and its action-gradient (K, B, A) from one forward: member k only
-            # sees act[k], so the pullback of ones gives each member's own gradient.
-            q, pullback = jax.vjp(lambda a: self.critic.apply(critic_params, obs, a), act)
-            (grad_a,) = pullback(jnp.ones_like(q))
-            td = losses.critic_loss(q, y)
-            similarity = gradient_similarity(grad_a)
-            return td + state.hparams.eta * similarity, (q, td, similarity)
 
-        (loss, (q, td, similarity)), grads = jax.value_and_grad(
-            loss_fn, has_aux=True)(state.critic_params)
-        state = apply_critic_grads(self, state, grads)
-        return state, {**critic_info(loss, q, target), "td_loss": td,
-                       "edac_similarity": similarity}
+EDAC = Algorithm(algos=("edac",), critic_step=critic_step, hparams=EDACHParams)

@@ -36,10 +36,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mimoq_jax.agent import Metrics, Params, action_distance, q_head_diagnostics
-from mimoq_jax.algorithms.base import adam, check_sweepable
-from mimoq_jax.algorithms.common import (adam_step, check_config, hparams_leaf, init_critic,
-                                         pick, q_heads, regress_critic, update_n)
+from mimoq_jax.agent import (Metrics, Params, action_distance, adam, adam_step,
+                             check_sweepable, q_head_diagnostics)
+from mimoq_jax.algorithms.common import (check_config, hparams_leaf, init_critic, pick,
+                                         q_heads, regress_critic)
 from mimoq_jax.config import Config
 from mimoq_jax.data.transforms import DataStats
 from mimoq_jax.networks import EnsembleCritic, GaussianActor, StateValue, gaussian_log_prob
@@ -92,7 +92,6 @@ class IQL:
                                          "actor_loss")
 
     __post_init__ = check_config
-    update_n = update_n
 
     @classmethod
     def sweepable(cls) -> tuple[str, ...]:

@@ -9,7 +9,7 @@ Out of distribution, n policy actions at s and n at s' get the pseudo-target
 ``pbrl_ood_start`` to ``pbrl_ood_mid`` over ``pbrl_ood_warmup_steps`` and is then divided by
 ``pbrl_ood_decay`` every 1000 steps down to ``pbrl_ood_min`` (a deterministic stand-in for
 the authors' rule, which decays only while the OOD Q-values fall). The actor is SAC's on
-the min over the heads (MIMO-Q's actor step, beta = 0). The std is the sample std
+the min over the heads (``SACAgent.actor_step``, beta = 0). The std is the sample std
 (``ddof = 1``), the scale the published betas were tuned with.
 
 ``pbrl_prior_scale > 0`` gives PBRL-prior: every member adds ``scale * p_k(s, a)``, a fixed,
@@ -19,8 +19,7 @@ the Polyak step leave them where they started).
 
 from __future__ import annotations
 
-import dataclasses
-from typing import ClassVar, Sequence
+from typing import Sequence
 
 import flax.linen as nn
 import flax.struct as struct
@@ -28,9 +27,9 @@ import jax
 import jax.numpy as jnp
 
 from mimoq_jax import losses
-from mimoq_jax.agent import Metrics, TrainState
-from mimoq_jax.algorithms.base import (PluginAgent, apply_critic_grads, critic_info,
-                                       repeat_policy_actions)
+from mimoq_jax.agent import (Algorithm, Metrics, SACAgent, TrainState, apply_critic_grads,
+                             critic_info, repeat_policy_actions)
+from mimoq_jax.config import Config
 from mimoq_jax.networks import EnsembleCritic, sample_action, tile_members
 
 DECAY_EVERY = 1000  # steps per decay of beta_ood (the authors decide once per 1000-step epoch)
@@ -38,8 +37,6 @@ DECAY_EVERY = 1000  # steps per decay of beta_ood (the authors decide once per 1
 
 @struct.dataclass
 class PBRLHParams:
-    beta: jax.Array
-    target_entropy: jax.Array
     pbrl_beta_in: jax.Array
     pbrl_ood_start: jax.Array
     pbrl_ood_mid: jax.Array
@@ -93,67 +90,67 @@ def ood_target(q_ood: jax.Array, weight: jax.Array) -> jax.Array:
     return jnp.maximum(q_ood - weight * jnp.std(q_ood, axis=0, ddof=1), 0.0)
 
 
-@dataclasses.dataclass(frozen=True)
-class PBRL(PluginAgent):
-    """Pessimistic bootstrapping (sweepable: ``pbrl_beta_in``, ``pbrl_ood_start``,
-    ``pbrl_ood_mid``, ``pbrl_ood_min``)."""
+def pbrl_critic(config: Config) -> nn.Module:
+    """The K bootstrapped Q-functions, with the fixed random prior when
+    ``pbrl_prior_scale > 0`` (PBRL-prior)."""
+    if config.pbrl_prior_scale > 0:
+        return PriorEnsembleCritic(tuple(config.hidden_dims), config.num_members,
+                                   config.pbrl_prior_scale)
+    return EnsembleCritic(tuple(config.hidden_dims), config.num_members)
 
-    ALGOS: ClassVar[tuple[str, ...]] = ("pbrl",)
-    OWN_HPARAMS: ClassVar[tuple[str, ...]] = ("pbrl_beta_in", "pbrl_ood_start", "pbrl_ood_mid",
-                                              "pbrl_ood_min")
-    HPARAMS: ClassVar[type] = PBRLHParams
 
-    @property
-    def critic(self):
-        c = self.config
-        if c.pbrl_prior_scale > 0:
-            return PriorEnsembleCritic(tuple(c.hidden_dims), c.num_members, c.pbrl_prior_scale)
-        return EnsembleCritic(tuple(c.hidden_dims), c.num_members)
+def beta_ood(agent: SACAgent, state: TrainState) -> jax.Array:
+    """``ood_weight`` at the state's step with its swept scalars."""
+    c, hp = agent.config, state.hparams.own
+    return ood_weight(state.step, hp.pbrl_ood_start, hp.pbrl_ood_mid, hp.pbrl_ood_min,
+                      c.pbrl_ood_warmup_steps, c.pbrl_ood_decay)
 
-    def beta_ood(self, state: TrainState) -> jax.Array:
-        c, hp = self.config, state.hparams
-        return ood_weight(state.step, hp.pbrl_ood_start, hp.pbrl_ood_mid, hp.pbrl_ood_min,
-                          c.pbrl_ood_warmup_steps, c.pbrl_ood_decay)
 
-    def _critic_step(self, state: TrainState, batch: dict, key: jax.Array
-                     ) -> tuple[TrainState, Metrics]:
-        c, k, n = self.config, self.config.num_members, self.config.pbrl_num_ood_actions
-        next_key, ood_key, ood_next_key = jax.random.split(key, 3)
-        obs, next_obs = batch["observations"], batch["next_observations"]
-        b = obs.shape[0]
+def critic_step(agent: SACAgent, state: TrainState, batch: dict, key: jax.Array
+                ) -> tuple[TrainState, Metrics]:
+    """One Adam step of every Q-function on its in-distribution and OOD regressions
+    (sweepable: ``pbrl_beta_in``, ``pbrl_ood_start``, ``pbrl_ood_mid``, ``pbrl_ood_min``)."""
+    c, k, n = agent.config, agent.config.num_members, agent.config.pbrl_num_ood_actions
+    next_key, ood_key, ood_next_key = jax.random.split(key, 3)
+    obs, next_obs = batch["observations"], batch["next_observations"]
+    b = obs.shape[0]
 
-        mean, log_std = self.actor.apply(state.actor_params, next_obs)
-        next_act, next_log_prob = sample_action(next_key, mean, log_std)
-        next_q = self.critic.apply(state.target_critic_params, tile_members(next_obs, k),
-                                   tile_members(next_act, k))  # (K, B)
-        entropy = -jnp.exp(state.log_alpha) * next_log_prob if c.entropy_bonus else None
-        target = in_distribution_target(batch["rewards"], batch["terminals"], next_q,
-                                        state.hparams.pbrl_beta_in, c.gamma, entropy)
+    mean, log_std = agent.actor.apply(state.actor_params, next_obs)
+    next_act, next_log_prob = sample_action(next_key, mean, log_std)
+    next_q = agent.critic.apply(state.target_critic_params, tile_members(next_obs, k),
+                                tile_members(next_act, k))  # (K, B)
+    entropy = -jnp.exp(state.log_alpha) * next_log_prob if c.entropy_bonus else None
+    target = in_distribution_target(batch["rewards"], batch["terminals"], next_q,
+                                    state.hparams.own.pbrl_beta_in, c.gamma, entropy)
 
-        # n policy actions at s (penalty beta_ood) and n at s' (fixed weight), 2nB pairs.
-        act_s, _ = repeat_policy_actions(self, state.actor_params, obs, n, ood_key)
-        act_n, _ = repeat_policy_actions(self, state.actor_params, next_obs, n, ood_next_key)
-        rows = lambda x: jnp.broadcast_to(x, (n,) + x.shape).reshape(n * b, -1)
-        obs_ood = tile_members(jnp.concatenate([rows(obs), rows(next_obs)]), k)
-        act_ood = tile_members(jnp.concatenate([act_s.reshape(n * b, -1),
-                                                act_n.reshape(n * b, -1)]), k)
-        beta_ood = self.beta_ood(state)
-        weight = jnp.concatenate([jnp.full((n * b,), beta_ood),
-                                  jnp.full((n * b,), c.pbrl_ood_next_weight)])
+    # n policy actions at s (penalty beta_ood) and n at s' (fixed weight), 2nB pairs.
+    act_s, _ = repeat_policy_actions(agent, state.actor_params, obs, n, ood_key)
+    act_n, _ = repeat_policy_actions(agent, state.actor_params, next_obs, n, ood_next_key)
+    rows = lambda x: jnp.broadcast_to(x, (n,) + x.shape).reshape(n * b, -1)
+    obs_ood = tile_members(jnp.concatenate([rows(obs), rows(next_obs)]), k)
+    act_ood = tile_members(jnp.concatenate([act_s.reshape(n * b, -1),
+                                            act_n.reshape(n * b, -1)]), k)
+    weight_s = beta_ood(agent, state)
+    weight = jnp.concatenate([jnp.full((n * b,), weight_s),
+                              jnp.full((n * b,), c.pbrl_ood_next_weight)])
 
-        def loss_fn(critic_params):
-            q = self.critic.apply(critic_params, tile_members(obs, k),
-                                  tile_members(batch["actions"], k))
-            q_ood = self.critic.apply(critic_params, obs_ood, act_ood)  # (K, 2nB)
-            loss_in = losses.critic_loss(q, target)
-            loss_ood = losses.critic_loss(q_ood, ood_target(q_ood, weight))
-            return loss_in + loss_ood, (q, q_ood, loss_in, loss_ood)
+    def loss_fn(critic_params):
+        q = agent.critic.apply(critic_params, tile_members(obs, k),
+                               tile_members(batch["actions"], k))
+        q_ood = agent.critic.apply(critic_params, obs_ood, act_ood)  # (K, 2nB)
+        loss_in = losses.critic_loss(q, target)
+        loss_ood = losses.critic_loss(q_ood, ood_target(q_ood, weight))
+        return loss_in + loss_ood, (q, q_ood, loss_in, loss_ood)
 
-        (loss, (q, q_ood, loss_in, loss_ood)), grads = jax.value_and_grad(
-            loss_fn, has_aux=True)(state.critic_params)
-        state = apply_critic_grads(self, state, grads)
-        return state, {**critic_info(loss, q, target), "pbrl_loss_in": loss_in,
-                       "pbrl_loss_ood": loss_ood, "pbrl_beta_ood": beta_ood,
-                       "pbrl_std_next": jnp.mean(jnp.std(next_q, axis=0, ddof=1)),
-                       "pbrl_std_ood": jnp.mean(jnp.std(q_ood[:, :n * b], axis=0, ddof=1)),
-                       "pbrl_q_ood_mean": jnp.mean(q_ood[:, :n * b])}
+    (loss, (q, q_ood, loss_in, loss_ood)), grads = jax.value_and_grad(
+        loss_fn, has_aux=True)(state.critic_params)
+    state = apply_critic_grads(agent, state, grads)
+    return state, {**critic_info(loss, q, target), "pbrl_loss_in": loss_in,
+                   "pbrl_loss_ood": loss_ood, "pbrl_beta_ood": weight_s,
+                   "pbrl_std_next": jnp.mean(jnp.std(next_q, axis=0, ddof=1)),
+                   "pbrl_std_ood": jnp.mean(jnp.std(q_ood[:, :n * b], axis=0, ddof=1)),
+                   "pbrl_q_ood_mean": jnp.mean(q_ood[:, :n * b])}
+
+
+PBRL = Algorithm(algos=("pbrl",), critic_step=critic_step, hparams=PBRLHParams,
+                 critic=pbrl_critic)

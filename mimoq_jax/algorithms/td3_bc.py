@@ -35,12 +35,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mimoq_jax.agent import (TD3BC_ACTOR_METRICS, Metrics, Params, action_distance,
-                             q_head_diagnostics)
-from mimoq_jax.algorithms.base import adam, check_sweepable
-from mimoq_jax.algorithms.common import (adam_step, behaviour_mse, check_config,
-                                         deterministic_act, hparams_leaf, init_critic, pick,
-                                         q_heads, regress_critic, update_n)
+from mimoq_jax.agent import (Metrics, Params, action_distance, adam, adam_step,
+                             check_sweepable, q_head_diagnostics, skip_of)
+from mimoq_jax.algorithms.common import (behaviour_mse, check_config, deterministic_act,
+                                         hparams_leaf, init_critic, pick, q_heads,
+                                         regress_critic)
 from mimoq_jax.config import Config
 from mimoq_jax.data.transforms import DataStats
 from mimoq_jax.networks import DeterministicActor, EnsembleCritic
@@ -97,7 +96,6 @@ class TD3BC:
     FINITE: ClassVar[tuple[str, ...]] = ("critic_loss", "q_abs_max", "actor_loss")
 
     __post_init__ = check_config
-    update_n = update_n
     act = deterministic_act  # evaluated as the others are; a key changes nothing
 
     @classmethod
@@ -168,11 +166,6 @@ class TD3BC:
         return state, {"actor_loss": loss, "td3bc_lambda": lmbda, "td3bc_bc_loss": bc,
                        "td3bc_q_pi": jnp.mean(q_pi)}
 
-    def skip_actor_step(self, state: TD3BCState, batch: dict) -> tuple[TD3BCState, Metrics]:
-        # Placeholders of the actor metrics (agent.ACTOR_METRICS): every reducer leaves
-        # these steps out.
-        return state, {name: jnp.zeros((), jnp.float32) for name in TD3BC_ACTOR_METRICS}
-
     # ----------------------------------------------------------------- update
     def update(self, state: TD3BCState, batch: dict) -> tuple[TD3BCState, Metrics]:
         """Critic step; actor + target step when ``(step + 1) % policy_freq == 0``."""
@@ -180,7 +173,7 @@ class TD3BC:
         key, noise_key = jax.random.split(state.key)
         state, info = self.critic_step(state, batch, noise_key)
         do_policy = (state.step + 1) % self.config.policy_freq == 0
-        state, actor_info = jax.lax.cond(do_policy, self.actor_step, self.skip_actor_step,
+        state, actor_info = jax.lax.cond(do_policy, self.actor_step, skip_of(self.actor_step),
                                          state, batch)
         state = state.replace(key=key, step=state.step + 1)
         return state, {**info, **actor_info, "policy_updated": do_policy.astype(jnp.float32)}

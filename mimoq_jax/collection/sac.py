@@ -1,4 +1,4 @@
-"""Online SAC on a growing replay buffer: the project's agent and its ``update_n``.
+"""Online SAC on a growing replay buffer: the project's agent and its training chunk.
 
 One jitted call per batched env step inserts the new rows into the device buffer (its own
 small donated call) and then runs ``num_envs * utd`` updates on batches drawn from the
@@ -21,7 +21,10 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from mimoq_jax.agent import MIMOQ
+from mimoq_jax import windows
+from mimoq_jax.agent import SACAgent
+from mimoq_jax.algorithms import make_agent as make_library_agent
+from mimoq_jax.chunks import masked_update_n
 from mimoq_jax.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from mimoq_jax.collection.options import (
     ACTION_KEY_OFFSET,
@@ -56,9 +59,9 @@ def fmt_secs(seconds: float) -> str:
     return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
 
 
-def make_agent(settings: dict[str, Any], obs_dim: int, act_dim: int) -> MIMOQ:
+def make_agent(settings: dict[str, Any], obs_dim: int, act_dim: int) -> SACAgent:
     """SAC as this project's agent: naive ensemble critic, beta = 0."""
-    cfg = Config(critic="ensemble", num_members=SAC_CRITIC_MEMBERS, beta=0.0,
+    cfg = Config(algo="sac_n", num_members=SAC_CRITIC_MEMBERS, beta=0.0,
                  hidden_dims=tuple(settings["hidden"]),
                  actor_hidden_dims=tuple(settings["actor_hidden"]),
                  batch_size=settings["batch_size"], gamma=settings["gamma"],
@@ -66,12 +69,12 @@ def make_agent(settings: dict[str, Any], obs_dim: int, act_dim: int) -> MIMOQ:
                  alpha_lr=settings["lr"], policy_freq=settings["policy_freq"],
                  argmin_backward=False)
     try:
-        return MIMOQ(cfg, obs_dim, act_dim)
+        return make_library_agent(cfg, obs_dim, act_dim)
     except ValueError as e:
         raise UserError(str(e)) from None
 
 
-def make_act(agent: MIMOQ, seed: int):
+def make_act(agent: SACAgent, seed: int):
     """Jitted stochastic actions ``act(params, obs (n, obs), counter) -> (n, act)``."""
     act_key = jax.random.PRNGKey(seed + ACTION_KEY_OFFSET)
 
@@ -81,21 +84,23 @@ def make_act(agent: MIMOQ, seed: int):
     return jax.jit(act), act
 
 
-def make_train_call(agent: MIMOQ, n_updates: int, seed: int):
+def make_train_call(agent: SACAgent, n_updates: int, seed: int):
     """``train_call(state, buf, size, rows, next_obs, counter) -> (state, buf, actions,
     metrics)``: insert ``rows`` at ``size``, ``n_updates`` updates from the filled rows,
-    the new policy's actions for ``next_obs``. Compiled once (sizes and counters traced)."""
+    the new policy's actions for ``next_obs``, every update's metrics ``(n_updates, ...)``.
+    Compiled once (sizes and counters traced)."""
     _, act = make_act(agent, seed)
 
     @jax.jit
-    def train(state, buf, filled, next_obs, counter):
-        state, metrics = agent.update_n(state, {**buf, FILLED_KEY: filled}, n_updates)
-        return state, act(state.actor_params, next_obs, counter), metrics
+    def update_and_act(state, buf, filled, next_obs, counter):
+        state, per_step = masked_update_n(agent, state, {**buf, FILLED_KEY: filled},
+                                          n_updates, n_updates)
+        return state, act(state.actor_params, next_obs, counter), per_step
 
     def train_call(state, buf, size, rows, next_obs, counter):
         buf = insert_rows(buf, rows, size)
         filled = np.int32(size + rows["rewards"].shape[0])
-        state, actions, metrics = train(state, buf, filled, next_obs, counter)
+        state, actions, metrics = update_and_act(state, buf, filled, next_obs, counter)
         return state, buf, actions, metrics
 
     return train_call
@@ -172,7 +177,7 @@ def load_run(path: Path, state_template, obs_dim: int, act_dim: int):
     return tree["state"], tree["buffer"], snapshots, extra
 
 
-def _resume(opts: CollectOptions, agent: MIMOQ, settings: dict, ckpt: Path, init_state,
+def _resume(opts: CollectOptions, agent: SACAgent, settings: dict, ckpt: Path, init_state,
             capacity: int, log: Log):
     try:
         state, arrays, snapshots, extra = load_run(ckpt, init_state, agent.obs_dim,
@@ -191,7 +196,7 @@ def _resume(opts: CollectOptions, agent: MIMOQ, settings: dict, ckpt: Path, init
     return state, buffer, snapshots, extra
 
 
-def train_sac(opts: CollectOptions, agent: MIMOQ, settings: dict, gym_id: str, work: Path,
+def train_sac(opts: CollectOptions, agent: SACAgent, settings: dict, gym_id: str, work: Path,
               policies: Policies, log: Log = print) -> SacRun:
     """Trains (or continues training) SAC up to ``opts.train_steps`` env steps, stopping
     early at ``opts.stop_after`` (checkpointed: a re-run continues)."""
@@ -271,7 +276,10 @@ def train_sac(opts: CollectOptions, agent: MIMOQ, settings: dict, gym_id: str, w
                          if snapshots else "-")
             extra = ""
             if metrics is not None:
-                m = jax.device_get(metrics)
+                # The last call's updates, reduced as a record reduces them.
+                per_step = {k: np.asarray(v)[None] for k, v in jax.device_get(metrics).items()}
+                m = {k: v[0] for k, v in windows.reduce(
+                    per_step, per_step["policy_updated"].shape[1]).items()}
                 extra = (f"  alpha {float(m['alpha']):.3f}  critic_loss "
                          f"{float(m['critic_loss']):.3g}  q {float(m['q_mean']):.1f}")
             log(f"[train] step {step}/{steps_target}  {rate:6.0f} env steps/s  "
