@@ -24,7 +24,7 @@ from mimoq_jax.networks import sample_action, split_members, tile_members
 
 
 def min_target(agent: SACAgent, state: TrainState, batch: dict, key: jax.Array
-                    ) -> jax.Array:
+               ) -> jax.Array:
     """``y``, ``(B,)``: the min over the target critic's heads at ``(s', a')``, ``a'``
     drawn with ``key``."""
     c, k = agent.config, agent.config.num_members
