@@ -16,6 +16,7 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 import pytest
 
 from mimoq_jax.data import write_d4rl
+from mimoq_jax.training import Reporter
 from tests.random_data import random_action_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,3 +41,19 @@ def run_train(*args: str, env: dict | None = None, check: bool = False,
     return subprocess.run([sys.executable, "-m", "experiments.train", *args], cwd=REPO,
                           env=full_env, capture_output=True, text=True, check=check,
                           timeout=timeout)
+
+
+class Collect(Reporter):
+    """A training-loop reporter that keeps its messages and status lines (for asserts);
+    ``on_status`` is called with each status (e.g. to request a stop)."""
+
+    def __init__(self, on_status=None):
+        self.messages, self.statuses, self.on_status = [], [], on_status
+
+    def message(self, text):
+        self.messages.append(text)
+
+    def status(self, s):
+        self.statuses.append(s)
+        if self.on_status:
+            self.on_status(s)

@@ -18,7 +18,8 @@ from mimoq_jax.algorithms import make_agent
 from mimoq_jax.config import Config
 from mimoq_jax.data import open_dataset
 from mimoq_jax.run import FolderBusy, RunFolder
-from mimoq_jax.training import LoopOptions, Reporter, notice_if_slow, train
+from mimoq_jax.training import LoopOptions, notice_if_slow, train
+from tests.conftest import Collect
 
 TINY = Config(num_members=2, hidden_dims=(16, 16), actor_hidden_dims=(16, 16), batch_size=32)
 # Record windows (50 steps) longer than the chunks, and cut differently by each schedule.
@@ -34,19 +35,6 @@ def dataset(hopper_file):
 
 def agent():
     return make_agent(TINY, 11, 3)
-
-
-class Collect(Reporter):
-    def __init__(self, on_status=None):
-        self.messages, self.statuses, self.on_status = [], [], on_status
-
-    def message(self, text):
-        self.messages.append(text)
-
-    def status(self, s):
-        self.statuses.append(s)
-        if self.on_status:
-            self.on_status(s)
 
 
 def record_files(folder: RunFolder) -> dict[str, list[dict]]:

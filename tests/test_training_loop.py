@@ -19,7 +19,8 @@ from mimoq_jax.config import Config
 from mimoq_jax.data import open_dataset
 from mimoq_jax.errors import UserError
 from mimoq_jax.run import RunFolder, identity_differences
-from mimoq_jax.training import LoopOptions, Reporter, train
+from mimoq_jax.training import LoopOptions, train
+from tests.conftest import Collect
 
 TINY = Config(num_members=2, hidden_dims=(16, 16), actor_hidden_dims=(16, 16), batch_size=32)
 OPTS = LoopOptions(seeds=2, steps=300, eval_every=100, eval_episodes=1, max_episode_steps=20,
@@ -33,19 +34,6 @@ def dataset(hopper_file):
 
 def agent(cfg: Config = TINY):
     return make_agent(cfg, 11, 3)
-
-
-class Collect(Reporter):
-    def __init__(self, on_status=None):
-        self.messages, self.statuses, self.on_status = [], [], on_status
-
-    def message(self, text):
-        self.messages.append(text)
-
-    def status(self, s):
-        self.statuses.append(s)
-        if self.on_status:
-            self.on_status(s)
 
 
 def leaves(folder: RunFolder, step: int) -> list[np.ndarray]:
