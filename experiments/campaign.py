@@ -72,9 +72,9 @@ def layout() -> cq.Layout:
 
 def check_core(core: int) -> None:
     """Refuse a core this process may not run on (``taskset`` would fail in the run's
-    log only), naming the ones it may."""
+    log only), naming the ones it may; unpinned is always allowed."""
     allowed = sorted(os.sched_getaffinity(0))
-    if core not in allowed:
+    if core != cq.UNPINNED and core not in allowed:
         raise UserError(f"--core={core}: not a core this process may run on (allowed: "
                         f"{', '.join(map(str, allowed))}); the runs are pinned to it")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -390,3 +391,12 @@ def test_vmapped_and_table2_layouts_hold_all_seeds_in_one_unpinned_process() -> 
     cq.check_data(runs, table2)  # D4RL files are found by train, not by the queue
     with pytest.raises(Exception, match="unknown row"):
         cq.select_rows(["bc"], table2)
+
+
+def test_core_check_takes_unpinned_and_refuses_a_core_it_may_not_use() -> None:
+    from experiments import campaign
+    from mimoq_jax.errors import UserError
+    campaign.check_core(cq.UNPINNED)  # the flag's default: every free core
+    campaign.check_core(min(os.sched_getaffinity(0)))
+    with pytest.raises(UserError, match="--core=4096: not a core"):
+        campaign.check_core(4096)
