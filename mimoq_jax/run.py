@@ -15,6 +15,7 @@ process 0 holds the lock for all of them, and each writes its own record files.
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import importlib.metadata
 import json
@@ -28,6 +29,7 @@ from typing import Any, Iterable
 from mimoq_jax import records, strict_json
 from mimoq_jax.atomic import atomic_path, naming
 from mimoq_jax.checkpoint import CheckpointManager
+from mimoq_jax.config import Config
 from mimoq_jax.errors import UserError
 
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "mujoco", "gymnasium", "numpy")
@@ -69,11 +71,24 @@ def _flatten(obj: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix.rstrip("."): obj}
 
 
+def _added_setting_defaults() -> dict[str, Any]:
+    """``config.<field>`` -> the field's default, as written to ``config.json``."""
+    fields = {f.name: f.default for f in dataclasses.fields(Config)
+              if f.default is not dataclasses.MISSING}
+    return _flatten({"config": json.loads(strict_json.dumps(fields))})
+
+
 def identity_differences(old: dict, new: dict) -> list[str]:
-    """``"key: old -> new"`` for each dotted key whose value differs, sorted."""
+    """``"key: old -> new"`` for each dotted key whose value differs, sorted.
+
+    A setting the older record lacks is no difference while the new run keeps its
+    default: a setting is only ever added with a default that keeps the earlier behaviour,
+    so a run started before it was added resumes."""
     a, b = _flatten(old), _flatten(new)
+    added = _added_setting_defaults()
     return [f"{k}: {a.get(k, '(absent)')} -> {b.get(k, '(absent)')}"
-            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)
+            and not (k not in a and k in added and b.get(k) == added[k])]
 
 
 def default_folder(dataset: Any, config: Any, seed: int, root: str = "runs") -> Path:

@@ -244,6 +244,19 @@ def test_identity_differences_name_the_keys():
         "config.gamma: 0.99 -> 0.9", "data.rows: (absent) -> 3", "data.sha256: a -> b"]
 
 
+def test_a_setting_added_since_a_run_began_resumes_at_its_default_only():
+    """A run folder written before a setting existed resumes while the setting keeps its
+    default (the earlier behaviour), and is refused when it would change."""
+    new = json.loads(json.dumps({"config": dataclasses.asdict(Config())}))
+    old = {"config": {k: v for k, v in new["config"].items()
+                      if k not in ("alpha_max", "critic_layer_norm")}}
+    assert identity_differences(old, new) == []
+    changed = json.loads(json.dumps(new))
+    changed["config"]["critic_layer_norm"] = not Config().critic_layer_norm
+    assert identity_differences(old, changed) == [
+        f"config.critic_layer_norm: (absent) -> {changed['config']['critic_layer_norm']}"]
+
+
 def test_records_round_trip_a_cut_line(tmp_path):
     path = tmp_path / "m.jsonl"
     path.write_text(json.dumps({"step": 1, "x": [1.0, 2.0]}) + "\n" + '{"step": 2, "x')
