@@ -33,7 +33,8 @@ def sharded_run():
                # what is compared (both runs use the same flags).
                XLA_FLAGS="--xla_force_host_platform_device_count=2 "
                          "--xla_backend_optimization_level=0")
-    proc = subprocess.Popen([sys.executable, str(SHARDED_SCRIPT)], env=env,
+    # As a module from the repo root: the check imports this checkout, installed or not.
+    proc = subprocess.Popen([sys.executable, "-m", "tests.sharded_seeds_check"], env=env,
                             cwd=SHARDED_SCRIPT.parent.parent, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     yield proc
