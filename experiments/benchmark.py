@@ -27,9 +27,10 @@ does; the seeds section measures its one-device candidates on the first device.
 
 from __future__ import annotations
 
-from experiments.cli import configure_host_devices
+from experiments.cli import configure_cpu_compiles, configure_host_devices
 
 configure_host_devices()
+configure_cpu_compiles()
 
 import dataclasses  # noqa: E402 - JAX must not start before the host is split
 from pathlib import Path  # noqa: E402

@@ -25,6 +25,21 @@ def configure_host_devices() -> None:
             f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
 
 
+# XLA's newer CPU fusion emitters take about a third longer to compile an update here
+# (the tests' MIMO-Q K=3 16-unit update: 5.1-6.9 s against 3.5-4.0 s) and ran the K=10 2x256 update
+# no faster (26.6-29.8 against 29.6-29.9 updates/s), so the programs and the tests
+# compile with the older emitters. A user's own setting of the flag wins.
+CPU_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def configure_cpu_compiles() -> None:
+    """Add ``CPU_COMPILE_FLAGS`` to ``XLA_FLAGS`` before JAX is imported."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    extra = [f for f in CPU_COMPILE_FLAGS if f.split("=")[0] not in flags]
+    if extra:
+        os.environ["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
+
+
 def quiet_library_logs() -> None:
     """Keep libraries' start-up notes (no TPU found, font cache built) off the terminal."""
     import logging

@@ -28,8 +28,11 @@ from pathlib import Path
 
 from absl import app, flags
 
-from experiments.cli import parse_flags_one_line, run_reporting
-from mimoq_jax.checkpoint import CheckpointError
+from experiments.cli import configure_cpu_compiles, parse_flags_one_line, run_reporting
+
+configure_cpu_compiles()
+
+from mimoq_jax.checkpoint import CheckpointError  # noqa: E402 - flags before JAX starts
 from mimoq_jax.chunks import StopRequest
 from mimoq_jax.collection import CollectOptions, run_collection
 from mimoq_jax.collection.sac import CollectInterrupted

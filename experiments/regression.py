@@ -17,9 +17,12 @@ from pathlib import Path
 
 from absl import app, flags
 
-from experiments.cli import (check_output_file, parse_flags_one_line, quiet_library_logs,
-                             run_reporting)
-from experiments.config_flags import parse_ints
+from experiments.cli import (check_output_file, configure_cpu_compiles, parse_flags_one_line,
+                             quiet_library_logs, run_reporting)
+
+configure_cpu_compiles()
+
+from experiments.config_flags import parse_ints  # noqa: E402 - flags before JAX starts
 from mimoq_jax import strict_json
 from mimoq_jax.errors import UserError
 

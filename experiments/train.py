@@ -27,10 +27,11 @@ from pathlib import Path
 from absl import app, flags
 
 from experiments import config_flags
-from experiments.cli import (configure_host_devices, parse_flags_one_line, quiet_library_logs,
-                             run_reporting)
+from experiments.cli import (configure_cpu_compiles, configure_host_devices,
+                             parse_flags_one_line, quiet_library_logs, run_reporting)
 
 configure_host_devices()
+configure_cpu_compiles()
 
 FLAGS = flags.FLAGS
 

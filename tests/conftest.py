@@ -20,32 +20,17 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")  # ever
 
 import pytest
 
-from mimoq_jax.data import write_d4rl
-from mimoq_jax.training import Reporter
-from tests.random_data import random_action_dataset
+from experiments.cli import configure_cpu_compiles
+
+# The programs' CPU compile flags, before JAX starts, for this process, the programs the
+# tests start and xdist's workers: a test compiles as a user's run does.
+configure_cpu_compiles()
+
+from mimoq_jax.data import write_d4rl  # noqa: E402
+from mimoq_jax.training import Reporter  # noqa: E402
+from tests.random_data import random_action_dataset  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-
-# The default suite is mostly XLA compiling tiny agents; the CPU backend's -O0 compiles
-# them about twice as fast. Every comparison a test makes is between computations run
-# under the same flags (the programs a test starts inherit them), so what is checked does
-# not change. A selection with the slow tests keeps XLA's defaults: the long end-to-end
-# runs compile the program as a user's run does.
-FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-
-
-# Not applied: at -O0 XLA's CPU backend gave NaN gradients of a plain min over MIMO heads
-# (tests/test_losses.py's argmin-backward comparison) that the default level does not, so
-# the suite compiles as a user's run does. Kept named for the benchmark of the idea.
-USE_FAST_COMPILE = False
-
-
-def pytest_configure(config):
-    # Before any test module is imported, and so before JAX creates its CPU client.
-    flags = os.environ.get("XLA_FLAGS", "")
-    if (USE_FAST_COMPILE and config.getoption("markexpr") == "not slow"
-            and FAST_COMPILE not in flags):
-        os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE}".strip()
 
 # Tiny agent and evaluation, so an end-to-end run takes seconds on 2 CPU cores.
 TINY = ["--hidden=16,16", "--actor_hidden=16,16", "--K=2", "--batch_size=32",

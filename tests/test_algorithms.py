@@ -291,3 +291,14 @@ def test_update_runs_for_two_seeds_that_differ(algo):
     diag = seeds.vmapped_diagnostics(agent)(new, make_batch(seed=10), keys)
     for metric in ("q_data_spread", "q_pi_spread", "ood_spread_gap", "q_data_mean"):
         chex.assert_shape(diag[metric], (2,))
+    # The key alone makes two runs differ: seed 0's parameters and swept value in both
+    # rows, each row with its own key (a constant key inside ``update`` would make the
+    # two rows equal), and the same state twice gives the same numbers.
+    same = jax.tree.map(lambda x: x[np.array([0, 0])], state.replace(step=None)).replace(
+        step=state.step, key=state.key)
+    a, _ = runner.chunk(same, data, 3, 4)
+    a_again, _ = runner.chunk(same, data, 3, 4)
+    chex.assert_trees_all_equal(a, a_again)
+    for part in ("critic_params", "actor_params"):
+        assert any(not np.allclose(x[0], x[1]) for x in
+                   map(np.asarray, jax.tree.leaves(getattr(a, part)))), part

@@ -48,6 +48,7 @@ def test_resolve_fills_defaults_and_keeps_overrides():
 
 
 # -------------------------------------------------------------- seed candidates
+@pytest.mark.slow  # two chunk compiles of a benchmark-only candidate
 def test_lax_map_candidate_equals_vmapped_seeds():
     """The ``lax.map`` candidate runs each seed's un-vmapped update: same parameters and
     metrics as the vmapped path (so its timing is of the same work)."""

@@ -24,7 +24,6 @@ from mimoq_jax.algorithms.cql import sampled_actions
 from mimoq_jax.algorithms.pbrl import DECAY_EVERY
 from mimoq_jax.config import Config, preset_for
 from mimoq_jax.networks import sample_action, tile_members
-from mimoq_jax.seeds import masked_update_n
 from tests.random_data import as_batch, random_transitions
 
 OBS, ACT, B, K = 4, 2, 6, 3
@@ -255,24 +254,3 @@ def test_beta_q_scaled_weight_is_beta_times_mean_abs_min_q_exactly():
     q_before = [q_of(agent, state.critic_params, b["observations"][r], act_pi[r]).min()
                 for r in range(B)]
     assert abs(np.mean(np.abs(q_before)) - np.mean(np.abs(q_min))) > 1e-6
-
-
-# ------------------------------------------------------------------ seeds
-@pytest.mark.parametrize("algo", ["mimoq", "edac", "cql", "pbrl"])
-def test_the_key_alone_makes_two_runs_differ(algo):
-    """Two states with the SAME parameters and different keys diverge under updates (the
-    key drives every sample); the same key twice gives identical runs. A constant key
-    inside ``update`` would make the first pair identical."""
-    agent = make_agent(small(algo, num_members=2 if algo == "cql" else K,
-                             cql_num_actions=2, pbrl_num_ood_actions=2), OBS, ACT)
-    base = agent.init(jax.random.PRNGKey(0))
-    other = base.replace(key=jax.random.PRNGKey(1))
-    data = {k: jnp.concatenate([batch(s)[k] for s in range(4)]) for k in batch(0)}
-    run = jax.jit(lambda s: masked_update_n(agent, s, data, 3, 3)[0])
-    a, a_again, b_ = run(base), run(base), run(other)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(a_again)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(a.actor_params),
-                                                       jax.tree.leaves(b_.actor_params)))
-    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(a.critic_params),
-                                                       jax.tree.leaves(b_.critic_params)))

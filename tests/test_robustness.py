@@ -85,6 +85,7 @@ def test_sigkill_then_the_same_command_resumes_as_if_never_killed(hopper_file, t
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow  # a subprocess run; the in-process stop is test_training_loop's
 def test_sigterm_then_ctrl_c_checkpoint_and_exit_within_seconds(hopper_file, tmp_path):
     out = tmp_path / "interrupted"
     proc = _popen(_args(hopper_file, out, "--checkpoint_every=0", "--steps=10000000"))

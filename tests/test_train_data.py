@@ -1,11 +1,12 @@
-"""``experiments.train`` on a D4RL-layout walker2d file is scored on the v2–v4 walker model
-and says so in ``config.json`` and its log (one subprocess smoke test; the other sources'
-simulators are tested in-process in test_data_sources.py, test_data_minari.py and
-test_collect.py)."""
+"""A D4RL-layout walker2d file is scored on the v2–v4 walker model, and
+``experiments.train`` says so in ``config.json`` (the program end to end is a slow case; the
+other sources' simulators are tested in-process in test_data_sources.py,
+test_data_minari.py and test_collect.py)."""
 
 import json
 
 import numpy as np
+import pytest
 
 from mimoq_jax.data import open_dataset, write_d4rl
 from tests.conftest import TINY, run_train
@@ -23,6 +24,22 @@ def walker_file(path, **attrs):
     return path
 
 
+V2_V4 = {"gym_id": "Walker2d-v5", "description": "Walker2d-v5 with the v2–v4 walker2d.xml"}
+
+
+def test_a_walker2d_d4rl_file_is_scored_on_the_v2_v4_model_and_a_v5_file_on_v5s(tmp_path):
+    env = open_dataset("walker2d-medium",
+                       path=walker_file(tmp_path / "walker2d_medium-v2.hdf5")).eval_env.record()
+    assert {k: env[k] for k in V2_V4} == V2_V4
+    assert env["kwargs"]["xml_file"].endswith("/walker2d.xml")
+    v5 = open_dataset("walker2d-medium", path=walker_file(tmp_path / "v5.hdf5",
+                                                          env_id="Walker2d-v5"))
+    assert v5.eval_env.record() == {"gym_id": "Walker2d-v5", "kwargs": {},
+                                    "description": "Walker2d-v5 with its default "
+                                                   "walker2d_v5.xml"}
+
+
+@pytest.mark.slow  # a subprocess run; the record it writes is the one checked above
 def test_walker2d_d4rl_file_scored_on_the_v2_v4_model(tmp_path):
     path = walker_file(tmp_path / "walker2d_medium-v2.hdf5")
     out = tmp_path / "run"
