@@ -1,12 +1,14 @@
 """What every agent of ``mimoq_jax.algorithms`` is made of: Adam steps, critic regression and
-its metrics, the skip branch of a lazy step, the policy helpers and the diagnostics.
+its metrics, the skip branch of a lazy step, the policy helpers, the diagnostics, and the
+deterministic-actor machinery TD3-BC and ReBRAC share (the actor-and-targets step, the lazy
+update, their diagnostics).
 
 Every agent is a frozen dataclass of ``config``, shapes and the dataset's ``DataStats`` with
 one protocol -- ``init(key, **sweepable)``, a pure ``update(state, batch)``,
 ``act(actor_params, obs, key=None)``, ``diagnostics`` and a ``flax.struct`` state with
 ``actor_params``, ``key``, a shared int32 ``step`` and an ``hparams`` leaf -- built from
-these functions. Nothing here is SAC's: BC, TD3-BC and IQL import this file and not
-``mimoq``.
+these functions. Nothing here is SAC's: BC, TD3-BC, ReBRAC and IQL import this file and
+not ``mimoq``.
 
 Shapes: ``B`` batch rows, ``K`` members; critic outputs are ``(K, N)`` (member axis first).
 """
@@ -202,3 +204,78 @@ def q_head_diagnostics(q_data: jax.Array, q_pi: jax.Array) -> Metrics:
 def action_distance(policy_actions: jax.Array, actions: jax.Array) -> jax.Array:
     """Mean L2 distance of the policy's actions ``(B, a)`` from the dataset's ``(B, a)``."""
     return jnp.mean(jnp.linalg.norm(policy_actions - actions, axis=-1))
+
+
+# ------------------------------------------------------------------ deterministic actors
+# TD3-BC and ReBRAC: a critic step every update, and on the updates a policy schedule picks
+# one Adam step of a deterministic actor pi(s) followed by Polyak of the target actor and
+# critics. Each agent's file keeps its own losses, target, Q and schedule.
+def deterministic_actor_step(agent: Any, state: Any, batch: dict,
+                             q_used: Callable[[Params, jax.Array, jax.Array], jax.Array],
+                             actor_loss: Callable[..., tuple[jax.Array, jax.Array, jax.Array]],
+                             weight: jax.Array, names: tuple[str, str, str]
+                             ) -> tuple[Any, Metrics]:
+    """One Adam step of ``agent.actor`` (learning rate read from its optimiser state) on
+    ``actor_loss(q_used(critic_params, s, pi(s)), pi(s), a, weight)``, then
+    ``theta_bar <- tau theta + (1 - tau) theta_bar`` for the target actor (from the actor
+    just stepped) and the target critics.
+
+    ``q_used``: the Q the actor maximises, ``(critic params, obs (B, o), pi (B, a)) -> (B,)``
+    (TD3-BC: ``Q_1``; ReBRAC: the min over the critics); ``actor_loss``:
+    ``(q_pi, pi, a, weight) -> (loss, lambda, BC term)``; ``weight``: that loss's
+    hyper-parameter (TD3-BC's alpha, ReBRAC's beta_1). ``state`` holds ``actor_params``,
+    ``actor_opt_state``, ``critic_params`` and both targets. Metrics: ``actor_loss`` and,
+    under ``names``, lambda, the BC term and the mean of ``q_pi``.
+    """
+    c, obs = agent.config, batch["observations"]
+
+    def loss_fn(actor_params):
+        pi = agent.actor.apply(actor_params, obs)
+        q_pi = q_used(state.critic_params, obs, pi)
+        loss, lmbda, bc = actor_loss(q_pi, pi, batch["actions"], weight)
+        return loss, (lmbda, bc, q_pi)
+
+    (loss, (lmbda, bc, q_pi)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state.actor_params)
+    params, opt_state = adam_step(adam(c.actor_lr), state.actor_params, grads,
+                                  state.actor_opt_state)
+    state = state.replace(
+        actor_params=params, actor_opt_state=opt_state,
+        target_actor_params=optax.incremental_update(params, state.target_actor_params,
+                                                     c.tau),
+        target_critic_params=optax.incremental_update(
+            state.critic_params, state.target_critic_params, c.tau))
+    lambda_name, bc_name, q_name = names
+    return state, {"actor_loss": loss, lambda_name: lmbda, bc_name: bc,
+                   q_name: jnp.mean(q_pi)}
+
+
+def lazy_update(agent: Any, state: Any, batch: dict,
+                policy_due: Callable[[jax.Array], jax.Array]) -> tuple[Any, Metrics]:
+    """``update`` of an agent whose actor (and targets) step only on some updates: the batch
+    through ``agent.stats``; ``agent.critic_step(state, batch, key)`` with a key split off
+    ``state.key``; ``agent.actor_step(state, batch)`` on the new critic when
+    ``policy_due(state.step)`` (the update's step, before it is incremented), else the state
+    unchanged and zero actor metrics (``skip_branch``); then the key moves on and ``step``
+    by one. Metrics: the critic's, the actor's and ``policy_updated`` (1.0 or 0.0)."""
+    batch = agent.stats.transform_batch(batch)
+    key, noise_key = jax.random.split(state.key)
+    state, info = agent.critic_step(state, batch, noise_key)
+    do_policy = policy_due(state.step)
+    skip = skip_branch(jax.eval_shape(agent.actor_step, state, batch)[1])
+    state, actor_info = jax.lax.cond(do_policy, agent.actor_step, skip, state, batch)
+    state = state.replace(key=key, step=state.step + 1)
+    return state, {**info, **actor_info, "policy_updated": do_policy.astype(jnp.float32)}
+
+
+def deterministic_diagnostics(agent: Any, state: Any, batch: dict) -> Metrics:
+    """``diagnostics`` of an agent with a deterministic actor and K critics, on a raw batch
+    (through ``agent.stats`` first): the critics' disagreement at dataset and at policy
+    actions (``q_head_diagnostics``) and the policy action's distance from the data."""
+    batch = agent.stats.transform_batch(batch)
+    obs = batch["observations"]
+    pi = agent.actor.apply(state.actor_params, obs)
+    q_data = q_heads(agent.critic, state.critic_params, obs, batch["actions"])
+    q_pi = q_heads(agent.critic, state.critic_params, obs, pi)
+    return {**q_head_diagnostics(q_data, q_pi),
+            "action_distance": action_distance(pi, batch["actions"])}

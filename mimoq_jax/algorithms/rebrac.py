@@ -46,10 +46,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mimoq_jax.algorithms.common import (Metrics, Params, action_distance, adam, adam_step,
-                                         check_config, check_sweepable, deterministic_act,
-                                         hparams_leaf, init_critic, pick, q_head_diagnostics,
-                                         q_heads, regress_critic, skip_branch)
+from mimoq_jax.algorithms.common import (Metrics, Params, adam, check_config, check_sweepable,
+                                         deterministic_act, deterministic_actor_step,
+                                         deterministic_diagnostics, hparams_leaf, init_critic,
+                                         lazy_update, pick, q_heads, regress_critic)
 from mimoq_jax.algorithms.td3_bc import smoothed_target_action
 from mimoq_jax.config import Config
 from mimoq_jax.data.replay import BATCH_KEYS, NEXT_ACTIONS
@@ -164,50 +164,26 @@ class ReBRAC:
         return state, {**info, "rebrac_next_bc": jnp.mean(distance)}
 
     def actor_step(self, state: ReBRACState, batch: dict) -> tuple[ReBRACState, Metrics]:
-        """The actor step on ``L_pi``, then Polyak of the target actor and critics."""
-        c, obs = self.config, batch["observations"]
+        """The actor step on ``L_pi`` (its Q: the min over the critics), then Polyak of the
+        target actor and critics (``deterministic_actor_step``)."""
 
-        def loss_fn(actor_params):
-            pi = self.actor.apply(actor_params, obs)
-            q_pi = jnp.min(q_heads(self.critic, state.critic_params, obs, pi), axis=0)
-            loss, lmbda, bc = actor_loss(q_pi, pi, batch["actions"],
-                                         state.hparams.rebrac_actor_bc)
-            return loss, (lmbda, bc, q_pi)
+        def q_min(critic_params, obs, pi):
+            return jnp.min(q_heads(self.critic, critic_params, obs, pi), axis=0)
 
-        (loss, (lmbda, bc, q_pi)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.actor_params)
-        params, opt_state = adam_step(adam(c.actor_lr), state.actor_params, grads,
-                                      state.actor_opt_state)
-        state = state.replace(
-            actor_params=params, actor_opt_state=opt_state,
-            target_actor_params=optax.incremental_update(params, state.target_actor_params,
-                                                         c.tau),
-            target_critic_params=optax.incremental_update(
-                state.critic_params, state.target_critic_params, c.tau))
-        return state, {"actor_loss": loss, "rebrac_lambda": lmbda, "rebrac_bc": bc,
-                       "rebrac_q_pi": jnp.mean(q_pi)}
+        return deterministic_actor_step(self, state, batch, q_min, actor_loss,
+                                        state.hparams.rebrac_actor_bc,
+                                        ("rebrac_lambda", "rebrac_bc", "rebrac_q_pi"))
 
     # ----------------------------------------------------------------- update
     def update(self, state: ReBRACState, batch: dict) -> tuple[ReBRACState, Metrics]:
-        """Critic step; actor + target step when ``step % policy_freq == 0``."""
-        batch = self.stats.transform_batch(batch)
-        key, noise_key = jax.random.split(state.key)
-        state, info = self.critic_step(state, batch, noise_key)
-        do_policy = state.step % self.config.policy_freq == 0
-        skip = skip_branch(jax.eval_shape(self.actor_step, state, batch)[1])
-        state, actor_info = jax.lax.cond(do_policy, self.actor_step, skip, state, batch)
-        state = state.replace(key=key, step=state.step + 1)
-        return state, {**info, **actor_info, "policy_updated": do_policy.astype(jnp.float32)}
+        """Critic step; actor + target step when ``step % policy_freq == 0``, the first
+        update included (``lazy_update``, as CORL's ``rebrac.py``)."""
+        return lazy_update(self, state, batch,
+                           lambda step: step % self.config.policy_freq == 0)
 
     # ----------------------------------------------------------- diagnostics
     def diagnostics(self, state: ReBRACState, batch: dict, key: jax.Array) -> Metrics:
-        """The critics' disagreement at dataset and at policy actions (``q_head_diagnostics``)
-        and the policy action's distance from the data (``key`` unused)."""
+        """The critics' disagreement at dataset and at policy actions and the policy action's
+        distance from the data (``deterministic_diagnostics``; ``key`` unused)."""
         del key
-        batch = self.stats.transform_batch(batch)
-        obs = batch["observations"]
-        pi = self.actor.apply(state.actor_params, obs)
-        q_data = q_heads(self.critic, state.critic_params, obs, batch["actions"])
-        q_pi = q_heads(self.critic, state.critic_params, obs, pi)
-        return {**q_head_diagnostics(q_data, q_pi),
-                "action_distance": action_distance(pi, batch["actions"])}
+        return deterministic_diagnostics(self, state, batch)
