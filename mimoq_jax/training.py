@@ -33,6 +33,7 @@ from mimoq_jax import chunks, distributed, records, windows
 from mimoq_jax import seeds as seeds_lib
 from mimoq_jax.config import method_summary
 from mimoq_jax.data import normalized_score, transition_warnings
+from mimoq_jax.data.transforms import DataStats
 from mimoq_jax.evaluation import Evaluator
 from mimoq_jax.run import RunFolder, git_commit, package_versions
 from mimoq_jax.stats import finite_mean_std, royston_coefficient
@@ -172,9 +173,9 @@ def train(agent: Any, dataset: Any, grid: list[dict], opts: LoopOptions, folder:
     cfg = agent.config
     lo, hi = procs.rows(len(grid) * opts.seeds)
     recorded = provenance(cfg, dataset, opts, flags)
-    # In the agent's reward scale (its transforms), as its Q is.
-    scale = getattr(getattr(agent, "stats", None), "reward_scale", None) or 1.0
-    rewards = np.asarray(dataset.data["rewards"], np.float32) * np.float32(scale)
+    # In the agent's reward units (its transforms), as its Q is.
+    stats = getattr(agent, "stats", None) or DataStats()
+    rewards = stats.scale_rewards(np.asarray(dataset.data["rewards"], np.float32))
     recorded["q_bounds"] = list(records.q_bounds(rewards, cfg.gamma, opts.max_episode_steps))
     procs.open(folder, run_identity(cfg, grid, opts, dataset), recorded)
     if procs.leader:

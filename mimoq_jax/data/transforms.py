@@ -65,8 +65,16 @@ class DataStats:
             out["observations"] = self.normalize_obs(batch["observations"])
             out["next_observations"] = self.normalize_obs(batch["next_observations"])
         if self.reward_scale is not None:
-            out["rewards"] = batch["rewards"] * jnp.float32(self.reward_scale)
+            out["rewards"] = self.scale_rewards(batch["rewards"])
         return out
+
+    def scale_rewards(self, rewards):
+        """``rewards`` (a JAX or NumPy float32 array, any shape) in the agent's reward units,
+        the units its Q is in: times ``reward_scale`` in float32; as they came when reward
+        scaling is off. A NumPy array stays one (the host's Q bounds use this)."""
+        if self.reward_scale is None:
+            return rewards
+        return rewards * np.float32(self.reward_scale)
 
 
 def reward_scale(data: Mapping[str, np.ndarray]) -> float:
