@@ -3,9 +3,10 @@ subprocess, one after another (a program's flags cannot be defined twice in a pr
 a subprocess per case would pay the imports each time).
 
 A case is a train command line (``["--env=...", "--dry_run"]``), ``["PROBE", ...]`` (train's
-flags parsed, nothing run), or one starting ``"benchmark"`` / ``"collect"``; cases of one
-program must come together. Each comes back as ``{"code", "stdout", "stderr"}`` plus, for
-train, ``"config"`` (every Config flag's parsed value as text).
+flags parsed, nothing run), or one starting with the program it runs (``"train"``,
+``"benchmark"``, ``"collect"``, ``"campaign"``); cases of one program must come together.
+Each comes back as ``{"code", "stdout", "stderr"}`` plus, for train, ``"config"`` (every
+Config flag's parsed value as text).
 """
 
 from __future__ import annotations
@@ -42,8 +43,9 @@ def load(program):
 
 for argv in json.loads(sys.argv[1]):
     probe = argv[:1] == ["PROBE"]  # train, parse only
-    program = argv[0] if argv[:1] in (["benchmark"], ["collect"]) else "train"
-    argv = argv[1:] if probe or program != "train" else argv
+    named = argv[:1] in (["train"], ["benchmark"], ["collect"], ["campaign"])
+    program = argv[0] if named else "train"
+    argv = argv[1:] if probe or named else argv
     module = load(program)
     flags.FLAGS.unparse_flags()
     out_text, err, code = io.StringIO(), io.StringIO(), None
@@ -69,10 +71,12 @@ print("RESULTS" + json.dumps(out))
 
 
 
-def run_programs(cases: list[list[str]]) -> list[dict]:
-    """The reports of ``cases``, in order (see the module docstring)."""
+def run_programs(cases: list[list[str]], env: dict | None = None,
+                 timeout: float = 300) -> list[dict]:
+    """The reports of ``cases``, in order (see the module docstring), from one subprocess
+    with environment ``env`` (default: this one's) given ``timeout`` seconds in all."""
     proc = subprocess.run([sys.executable, "-c", DRIVER, json.dumps(cases)], cwd=REPO,
-                          capture_output=True, text=True, timeout=300)
+                          env=env, capture_output=True, text=True, timeout=timeout)
     line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULTS")), None)
     assert line, proc.stderr[-3000:]
     return json.loads(line[len("RESULTS"):])

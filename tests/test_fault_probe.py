@@ -5,8 +5,8 @@ table ``CASES`` is BUILD_NOTES' reliability table (the ids are its first column;
 below checks that the two list the same cases).
 
 The cases that need no signal run in one subprocess that runs the programs' ``main`` one
-after another (``DRIVER``), in two stages around the damage done to run folders between
-them; the cases with a signal, a peer that never comes or a file-size limit each run as
+after another (the tests' shared driver, ``tests.programs.run_programs``), in two stages
+around the damage done to run folders between them; the cases with a signal, a peer that never comes or a file-size limit each run as
 their own program, side by side. Tiny settings throughout, still minutes on two shared
 cores: slow.
 """
@@ -32,6 +32,7 @@ from mimoq_jax import records
 from mimoq_jax.collection.sac import checkpoint_step
 from mimoq_jax.data import write_d4rl
 from tests.conftest import REPO, TINY
+from tests.programs import run_programs
 from tests.random_data import random_action_dataset
 
 pytestmark = pytest.mark.slow
@@ -86,57 +87,14 @@ CASES: dict[str, tuple[str, str, str]] = {
                       r"--steps=30 is below the step this run already reached \(60\)"),
 }
 
-DRIVER = r"""
-import contextlib, importlib, io, json, sys
-from absl import app, flags, logging  # absl's own flags (--verbosity) are the baseline
-from experiments import cli, config_flags
-baseline = set(flags.FLAGS)
-loaded = []
-
-
-def load(program):
-    # One program's flags at a time: train, collect, benchmark and campaign share names.
-    if loaded and loaded[-1][0] == program:
-        return loaded[-1][1]
-    assert program not in [p for p, _ in loaded], f"{program} again: group the cases"
-    for name in set(flags.FLAGS) - baseline:
-        delattr(flags.FLAGS, name)
-    module = importlib.import_module(f"experiments.{program}")
-    if hasattr(module, "define_flags"):
-        module.define_flags()
-    loaded.append((program, module))
-    return module
-
-
-out = []
-for program, *argv in json.loads(sys.argv[1]):
-    module = load(program)
-    flags.FLAGS.unparse_flags()
-    if program == "train":
-        argv = config_flags.accept_no_underscore(
-            argv, config_flags.bool_flag_names(module.CONFIG_FLAGS))
-    err, code = io.StringIO(), None
-    with contextlib.redirect_stderr(err):
-        try:
-            cli.parse_flags_one_line([program, *argv])
-            module.main([program])
-            code = 0
-        except SystemExit as e:
-            code = e.code
-    out.append({"code": code, "stderr": err.getvalue()})
-print("RESULTS" + json.dumps(out))
-"""
-
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
 RUN = ["--env=hopper-random", *TINY, "--status_seconds=0"]
 
 
 def drive(cases: list[list[str]]) -> list[dict]:
-    proc = subprocess.run([sys.executable, "-c", DRIVER, json.dumps(cases)], cwd=REPO,
-                          env=ENV, capture_output=True, text=True, timeout=1800)
-    line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULTS")), None)
-    assert line, proc.stderr[-3000:]
-    return json.loads(line[len("RESULTS"):])
+    """The reports (``code``, ``stderr``, ...) of ``cases``, each ``[program, *args]``, run
+    one after another in one subprocess on the CPU."""
+    return run_programs(cases, env=ENV, timeout=1800)
 
 
 def free_port() -> int:
