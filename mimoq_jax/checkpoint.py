@@ -125,6 +125,15 @@ class CheckpointManager:
                 "(deleting them)")
         return None, None, []
 
+    def remove_all(self) -> None:
+        """Delete every checkpoint, and the ones set aside as corrupt."""
+        if not self.directory.is_dir():
+            return
+        for step in self.steps():
+            self.path(step).unlink(missing_ok=True)
+        for aside in self.directory.glob("ckpt_*.npz.corrupt"):
+            aside.unlink(missing_ok=True)
+
     def set_aside(self, step: int) -> Path:
         """Rename the checkpoint of ``step`` out of the checkpoint names (kept for a look)."""
         path = self.path(step)

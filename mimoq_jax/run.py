@@ -314,8 +314,7 @@ class RunFolder:
         cannot pick up a checkpoint of the run this one replaced."""
         for path in self.record_paths():
             path.unlink(missing_ok=True)
-        for step in self.checkpoints.steps():
-            self.checkpoints.path(step).unlink(missing_ok=True)
+        self.checkpoints.remove_all()  # a replaced run's set-aside files too
 
     def save_checkpoint(self, step: int, state: Any, extra: dict,
                         side_arrays: dict | None = None) -> Path:

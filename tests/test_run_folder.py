@@ -84,6 +84,22 @@ def test_a_lock_file_nobody_holds_does_not_block(tmp_path):
     RunFolder(path).check_usable()
 
 
+def test_starting_over_leaves_no_checkpoint_and_nothing_set_aside(tmp_path):
+    """``--noresume``: the replaced run's checkpoints, the ones set aside as corrupt and
+    its records are gone; a file of the user's beside them stays."""
+    with RunFolder(tmp_path / "run") as folder:
+        folder.open({"a": 1}, {})
+        ckpt = folder.path / records.CHECKPOINT_DIR
+        ckpt.mkdir()
+        for name in ("ckpt_0000000010.npz", "ckpt_0000000020.npz",
+                     "ckpt_0000000030.npz.corrupt", "notes.txt"):
+            (ckpt / name).write_bytes(b"x")
+        folder.train_path.write_text('{"step": 10}\n')
+        folder.start_fresh()
+        assert sorted(p.name for p in ckpt.iterdir()) == ["notes.txt"]
+        assert not folder.train_path.exists()
+
+
 def test_train_gives_the_folder_back_when_it_ends(dataset, tmp_path):
     opts = dataclasses.replace(OPTS, seeds=1, steps=20, eval_episodes=0)
     train(agent(), dataset, [{}], opts, RunFolder(tmp_path / "run"))
