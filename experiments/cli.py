@@ -25,9 +25,9 @@ def configure_host_devices() -> None:
             f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
 
 
-# XLA's newer CPU fusion emitters take about a third longer to compile an update here
-# (the tests' MIMO-Q K=3 16-unit update: 5.1-6.9 s against 3.5-4.0 s) and ran the K=10 2x256 update
-# no faster (26.6-29.8 against 29.6-29.9 updates/s), so the programs and the tests
+# XLA's newer CPU fusion emitters take about a third longer to compile an update here (the
+# tests' MIMO-Q K=3 16-unit update: 5.1-6.9 s against 3.5-4.0 s) and ran the K=10 2x256
+# update no faster (26.6-29.8 against 29.6-29.9 updates/s), so the programs and the tests
 # compile with the older emitters. A user's own setting of the flag wins.
 CPU_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 

@@ -68,7 +68,7 @@ class DataStats:
             out["rewards"] = self.scale_rewards(batch["rewards"])
         return out
 
-    def scale_rewards(self, rewards):
+    def scale_rewards(self, rewards: np.ndarray | jax.Array) -> np.ndarray | jax.Array:
         """``rewards`` (a JAX or NumPy float32 array, any shape) in the agent's reward units,
         the units its Q is in: times ``reward_scale`` in float32; as they came when reward
         scaling is off. A NumPy array stays one (the host's Q bounds use this)."""
