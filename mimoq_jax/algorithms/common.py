@@ -210,6 +210,25 @@ def action_distance(policy_actions: jax.Array, actions: jax.Array) -> jax.Array:
 # TD3-BC and ReBRAC: a critic step every update, and on the updates a policy schedule picks
 # one Adam step of a deterministic actor pi(s) followed by Polyak of the target actor and
 # critics. Each agent's file keeps its own losses, target, Q and schedule.
+def deterministic_init(agent: Any, key: jax.Array, hparams: dict, state_cls: type,
+                       hparams_cls: type) -> Any:
+    """A fresh ``state_cls`` of an agent with a deterministic actor and its critics, the
+    targets equal to the online nets; any keyword of ``agent.sweepable()`` in ``hparams``
+    may be a traced scalar (``hparams_cls`` holds the agent's own)."""
+    check_sweepable(type(agent).__name__, hparams, agent.sweepable())
+    actor_lr, critic_lr = (pick(hparams, agent.config, n) for n in ("actor_lr", "critic_lr"))
+    key, actor_key, critic_key = jax.random.split(key, 3)
+    actor_params = agent.actor.init(actor_key, jnp.zeros((1, agent.obs_dim)))
+    critic_params = init_critic(agent.critic, critic_key, agent.obs_dim, agent.act_dim)
+    return state_cls(
+        actor_params=actor_params, target_actor_params=actor_params,
+        critic_params=critic_params, target_critic_params=critic_params,
+        actor_opt_state=adam(actor_lr).init(actor_params),
+        critic_opt_state=adam(critic_lr).init(critic_params),
+        hparams=hparams_leaf(hparams_cls, agent.config, hparams), key=key,
+        step=jnp.zeros((), jnp.int32))
+
+
 def deterministic_actor_step(agent: Any, state: Any, batch: dict,
                              q_used: Callable[[Params, jax.Array, jax.Array], jax.Array],
                              actor_loss: Callable[..., tuple[jax.Array, jax.Array, jax.Array]],

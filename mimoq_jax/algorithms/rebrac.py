@@ -46,10 +46,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mimoq_jax.algorithms.common import (Metrics, Params, adam, check_config, check_sweepable,
-                                         deterministic_act, deterministic_actor_step,
-                                         deterministic_diagnostics, hparams_leaf, init_critic,
-                                         lazy_update, pick, q_heads, regress_critic)
+from mimoq_jax.algorithms.common import (Metrics, Params, check_config, deterministic_act,
+                                         deterministic_actor_step, deterministic_diagnostics,
+                                         deterministic_init, lazy_update, q_heads,
+                                         regress_critic)
 from mimoq_jax.algorithms.td3_bc import smoothed_target_action
 from mimoq_jax.config import Config
 from mimoq_jax.data.replay import BATCH_KEYS, NEXT_ACTIONS
@@ -128,18 +128,7 @@ class ReBRAC:
     def init(self, key: jax.Array, **hparams) -> ReBRACState:
         """A fresh state, targets equal to the online nets; any keyword of
         ``sweepable()`` may be a traced scalar."""
-        check_sweepable(type(self).__name__, hparams, self.sweepable())
-        actor_lr, critic_lr = (pick(hparams, self.config, n) for n in ("actor_lr", "critic_lr"))
-        key, actor_key, critic_key = jax.random.split(key, 3)
-        actor_params = self.actor.init(actor_key, jnp.zeros((1, self.obs_dim)))
-        critic_params = init_critic(self.critic, critic_key, self.obs_dim, self.act_dim)
-        return ReBRACState(
-            actor_params=actor_params, target_actor_params=actor_params,
-            critic_params=critic_params, target_critic_params=critic_params,
-            actor_opt_state=adam(actor_lr).init(actor_params),
-            critic_opt_state=adam(critic_lr).init(critic_params),
-            hparams=hparams_leaf(ReBRACHParams, self.config, hparams), key=key,
-            step=jnp.zeros((), jnp.int32))
+        return deterministic_init(self, key, hparams, ReBRACState, ReBRACHParams)
 
     # ------------------------------------------------------------ the steps
     def target(self, state: ReBRACState, batch: dict, key: jax.Array
