@@ -29,6 +29,8 @@ from mimoq_jax.networks import EnsembleCritic, tile_members
 from mimoq_jax.run import RunFolder
 from mimoq_jax.training import LoopOptions, train
 from tests.conftest import Collect
+# The same plain Adam, Polyak and tolerance as the TD3-BC reference step (TAU 5e-3 both).
+from tests.test_baselines import assert_step, host, ref_adam, ref_polyak
 
 OBS, ACT, B, K = 5, 2, 8, 2
 TINY = dict(hidden_dims=(16,), actor_hidden_dims=(16,), batch_size=B, num_members=K)
@@ -77,10 +79,6 @@ def batch_of(placed: dict, seed: int) -> dict[str, jax.Array]:
     return {k: v[rows] for k, v in placed.items()}
 
 
-def host(tree):
-    return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
-
-
 def perturbed(tree, seed: int, scale: float = 0.1):
     rng = np.random.default_rng(seed)
     return jax.tree.map(lambda x: jnp.asarray(x + scale * rng.normal(size=x.shape), x.dtype),
@@ -116,28 +114,6 @@ def ref_actor(params, obs, xp=np):
     p = params["params"]
     h = xp.maximum(obs @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"], 0.0)
     return xp.tanh(h @ p["Dense_1"]["kernel"] + p["Dense_1"]["bias"])
-
-
-def ref_adam(params, grads, opt_state):
-    """One Adam step (b1 0.9, b2 0.999, eps 1e-8) from the moments in ``opt_state``."""
-    adam_state = opt_state.inner_state[0]
-    lr = float(opt_state.hyperparams["learning_rate"])
-    t = int(adam_state.count) + 1
-
-    def one(p, g, m, v):
-        m = 0.9 * np.asarray(m, np.float64) + 0.1 * g
-        v = 0.999 * np.asarray(v, np.float64) + 0.001 * g**2
-        return p - lr * (m / (1 - 0.9**t)) / (np.sqrt(v / (1 - 0.999**t)) + 1e-8)
-
-    return jax.tree.map(one, host(params), host(grads), adam_state.mu, adam_state.nu)
-
-
-def ref_polyak(online, target):
-    return jax.tree.map(lambda o, t: TAU * o + (1 - TAU) * t, host(online), host(target))
-
-
-def assert_step(got, want) -> None:
-    chex.assert_trees_all_close(host(got), want, rtol=2e-4, atol=2e-6)
 
 
 # ------------------------------------------------------------------ next actions
