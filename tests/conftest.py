@@ -23,8 +23,18 @@ import pytest
 from experiments.cli import configure_cpu_compiles
 
 # The programs' CPU compile flags, before JAX starts, for this process, the programs the
-# tests start and xdist's workers: a test compiles as a user's run does.
+# tests start and xdist's workers: a test compiles as a user's run does, except that...
 configure_cpu_compiles()
+# ...the suite's compiles run at XLA's backend level 1, not the default 3. The suite is
+# mostly compiling tiny agents, and measured here level 1 compiles them 1.4-4x faster
+# (the tests' MIMO-Q K=3 16-unit init 3.4 s against 9.1 s, its 4-step chunk 7.2 against
+# 10.3; TD3-BC's init 1.9 against 7.5) while they run no slower. The programs keep the
+# default: level 1 ran the K=10 2x256 update at 17.7 against 23.2 updates/s. (Level 0 is
+# not an option: it gave NaN gradients of a plain min over MIMO heads.) A user's own
+# setting of the level wins.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=1").strip()
 
 from mimoq_jax.data import write_d4rl  # noqa: E402
 from mimoq_jax.training import Reporter  # noqa: E402
