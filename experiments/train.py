@@ -73,10 +73,14 @@ def _sweepable_everywhere() -> list[str]:
 for _name in _sweepable_everywhere():
     flags.DEFINE_list(f"sweep_{_name}", None, f"{_name} values, vmapped with the seeds")
 flags.DEFINE_list("sweep_K", None, "K values, one run after another (sub-folders K<k>)")
+from mimoq_jax.config import DEFAULT_PRESET, VARIANTS  # noqa: E402 (after the XLA flags)
+
 flags.DEFINE_string("preset", None, "named per-dataset settings of --algo: 'paper' (its "
                     "published method; for MIMO-Q the entropy bonus in the target and a fixed "
-                    "beta) or a variant (MIMO-Q: 'qscaled'); default: "
-                    "mimoq_jax.config.DEFAULT_PRESET (MIMO-Q: qscaled), else paper")
+                    "beta) or a variant (MIMO-Q: "
+                    + ", ".join(repr(n) for n in VARIANTS["mimoq"]) + "); default: "
+                    + ", ".join(f"{a}: {p}" for a, p in DEFAULT_PRESET.items())
+                    + ", else paper")
 flags.DEFINE_bool("dry_run", False, "print the settings each run would use, then exit "
                   "(no data read, nothing written)")
 

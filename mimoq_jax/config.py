@@ -67,6 +67,12 @@ class Config:
     # Not in the paper: > 0 clips the temperature at this value after each step (0: SAC's
     # unbounded auto-tuning).
     alpha_max: float = 0.0
+    # A probe, not a fix and not in the paper: the std of the critic target's a' draw as a
+    # fraction of the policy's (1: a' ~ pi(.|s'), the paper's; 0: a' = tanh(mean), the
+    # policy's mode). log pi(a'|s') stays the policy's own density at that a'. It separates
+    # "the target values near-random actions of a wide policy" from the min-over-heads
+    # pessimism (BUILD_NOTES, "MIMO-Q on the mixed sets").
+    target_action_std: float = 1.0
 
     # --- EDAC (An et al. 2021): SAC-N + eta * ensemble-gradient similarity
     eta: float = 1.0  # weight of the mean pairwise cosine similarity of the action-gradients
@@ -160,6 +166,9 @@ class Config:
             raise ValueError(f"init_alpha must be > 0, got {self.init_alpha}")
         if self.alpha_max < 0:
             raise ValueError(f"alpha_max must be >= 0 (0: unbounded), got {self.alpha_max}")
+        if not 0.0 <= self.target_action_std <= 1.0:
+            raise ValueError(f"target_action_std must lie in [0, 1] (a fraction of the "
+                             f"policy's std), got {self.target_action_std}")
         if self.alpha_max and self.init_alpha > self.alpha_max:
             raise ValueError(f"init_alpha {self.init_alpha} is above alpha_max "
                              f"{self.alpha_max}")

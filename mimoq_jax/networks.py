@@ -222,10 +222,11 @@ def _tanh_log_det(u: jax.Array) -> jax.Array:
     return jnp.sum(2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
 
 
-def sample_action(key: jax.Array, mean: jax.Array, log_std: jax.Array
-                  ) -> tuple[jax.Array, jax.Array]:
-    """Reparameterised ``a = tanh(mean + std * eps)`` and ``log pi(a|s)`` (summed over dims)."""
-    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+def sample_action(key: jax.Array, mean: jax.Array, log_std: jax.Array,
+                  std_scale: float = 1.0) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised ``a = tanh(mean + std_scale * std * eps)`` and ``log pi(a|s)``
+    (summed over dims) under the policy's own std whatever ``std_scale``."""
+    u = mean + std_scale * jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
     return jnp.tanh(u), gaussian_log_prob(u, mean, log_std) - _tanh_log_det(u)
 
 

@@ -118,6 +118,30 @@ def test_min_target_critic_loss_uses_the_target_critic(algo):
     assert abs(wrong - want) > 1e-2 * abs(want)
 
 
+def test_a_zero_target_std_backs_up_the_policys_mode():
+    """``target_action_std=0``: a' = tanh(mean) and log pi(a'|s') the policy's density at
+    its mode, derived here in NumPy without the library's sampler."""
+    agent = make_agent(small("mimoq", entropy_bonus=True, target_action_std=0.0), OBS, ACT)
+    state, b = trained_state(agent), batch(1)
+    _, info = jax.jit(agent.update)(state, b)
+    mean, log_std = (np.asarray(x, np.float64) for x in agent.actor.apply(
+        state.actor_params, b["next_observations"]))
+    mode = np.tanh(mean)
+    logp = np.sum(-log_std - 0.5 * np.log(2 * np.pi) - np.log(1 - mode ** 2), axis=-1)
+    alpha, c = float(jnp.exp(state.log_alpha)), agent.config
+    y = np.array([float(b["rewards"][r]) + c.gamma * (1 - float(b["terminals"][r])) * (
+        q_of(agent, state.target_critic_params, b["next_observations"][r], mode[r]).min()
+        - alpha * logp[r]) for r in range(B)])
+    np.testing.assert_allclose(float(info["critic_loss"]), td_loss(agent, state, b, y),
+                               rtol=1e-4)
+    # The paper's draw (std 1) gives another loss from the same state and key.
+    paper = make_agent(small("mimoq", entropy_bonus=True), OBS, ACT)
+    assert abs(float(jax.jit(paper.update)(state, b)[1]["critic_loss"])
+               - float(info["critic_loss"])) > 1e-3 * abs(float(info["critic_loss"]))
+    with pytest.raises(ValueError, match="target_action_std must lie in"):
+        small("mimoq", target_action_std=1.5).validate()
+
+
 def test_edac_diversity_term_reaches_the_critic_gradient():
     """eta only enters through the similarity term: if that term were cut off from the
     gradient (a stop_gradient), eta = 0 and eta = 5 would give the same critic update."""

@@ -164,10 +164,10 @@ def min_over_heads(apply_fn: CriticApply, params, obs: jax.Array, act: jax.Array
 def min_target(agent: SACAgent, state: TrainState, batch: dict, key: jax.Array
                ) -> jax.Array:
     """``y``, ``(B,)``: the min over the target critic's heads at ``(s', a')``, ``a'``
-    drawn with ``key``."""
+    drawn with ``key`` (its std scaled by ``target_action_std``, 1 unless probing)."""
     c, k = agent.config, agent.config.num_members
     mean, log_std = agent.actor.apply(state.actor_params, batch["next_observations"])
-    next_act, next_log_prob = sample_action(key, mean, log_std)
+    next_act, next_log_prob = sample_action(key, mean, log_std, c.target_action_std)
     next_q = agent.critic.apply(state.target_critic_params,
                                 tile_members(batch["next_observations"], k),
                                 tile_members(next_act, k))  # (K, B)
