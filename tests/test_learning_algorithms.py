@@ -5,13 +5,18 @@
 On Hopper-v5 data of uniformly random actions made here (``MIMOQ_ALGO_DATA`` transitions,
 default 100k), each algorithm -- its published settings for hopper-random, shrunk to fit a
 2-core CPU: 2 x 64 nets, EDAC with N = 10 instead of 50, one seed, ``MIMOQ_ALGO_STEPS``
-gradient steps (default 10k) -- must end at least 2 normalised points above the normalised
-return of the data's own episodes (deterministic policy, 5 episodes). A bar this low only
-says "it learns from the data": random data is the hardest D4RL kind for every method (CQL
-10.8, EDAC 25.3, PBRL 31.6, TD3+BC 8.5, IQL ~7.9 normalised after 1-3M steps in their
-papers). TD3-BC and IQL run with their transforms (state normalisation, reward scaling)
-read from that data, IQL's actor-lr cosine over the check's own steps; ReBRAC at its
-published batch of 1024, its batches carrying the data's next actions.
+gradient steps (default 10k; ``ALGO_STEPS`` below for the exceptions) -- must end at least
+2 normalised points above the normalised return of the data's own episodes (deterministic
+policy, 5 episodes). The bar is low because random data is the hardest D4RL kind for every
+method (CQL 10.8, EDAC 25.3, PBRL 31.6, TD3+BC 8.5, IQL ~7.9 normalised after 1-3M steps
+in their papers). TD3-BC and IQL run with their transforms (state normalisation, reward
+scaling) read from that data, IQL's actor-lr cosine over the check's own steps; ReBRAC at
+its published batch of 1024, its batches carrying the data's next actions.
+
+What this bar does not say (measured 2026-12-18, one core, this data and evaluation): the
+policy that always outputs the zero action scores 5.32, and BC of the data's random
+actions (``bc``'s preset, 10k steps) 3.39, which passes the bar. So passing separates a
+method from the data's own episodes, not from doing nothing or from imitating the data.
 
 BC cannot beat the data it imitates, so its check is on the demo dataset shipped in the
 package (a medium-replay sample of a SAC run: its episodes score 4.1 normalised, the
@@ -42,7 +47,22 @@ from mimoq_jax.evaluation import evaluate
 from mimoq_jax.seeds import masked_update_n
 from tests.random_data import random_action_dataset
 
-STEPS = int(os.environ.get("MIMOQ_ALGO_STEPS", 10_000))
+DEFAULT_STEPS = 10_000
+# Checks whose budget is not the default 10k updates, and why (MIMOQ_ALGO_STEPS, when set,
+# overrides every check's):
+ALGO_STEPS: dict[str, int] = {
+    # PBRL regresses each of its 10 heads on 20 OOD actions per state besides the data
+    # (21 x 256 rows per head per update): 82 ms per update on one core here at 2 x 64, so
+    # 10k updates (~14 min) do not fit the slow set's time; 5k trained in 408 s.
+    "pbrl": 5_000,
+    # IQL's policy is advantage-weighted regression on the data's actions: at 10k updates
+    # it scored 2.17 (2.03 with CORL's state normalisation in place of the authors' reward
+    # scaling), at 30k 2.07, below BC of the same data (3.39); at 100k 6.87 (2.3 ms per
+    # update, 233 s). Its settings match the authors' code; 100k is 10 % of their 1M, and
+    # its actor-lr cosine spans the check's steps either way.
+    "iql": 100_000,
+}
+STEPS_OVERRIDE = os.environ.get("MIMOQ_ALGO_STEPS")
 DATA_SIZE = int(os.environ.get("MIMOQ_ALGO_DATA", 100_000))
 CHUNK = 1000
 BAR = 2.0
@@ -55,6 +75,12 @@ def hopper_random():
     return data, score
 
 
+def steps_for(algo: str) -> int:
+    """The check's number of updates for ``algo``: ``MIMOQ_ALGO_STEPS`` when set, else its
+    entry of ``ALGO_STEPS``, else the default."""
+    return int(STEPS_OVERRIDE) if STEPS_OVERRIDE else ALGO_STEPS.get(algo, DEFAULT_STEPS)
+
+
 def shrunk_config(algo: str, kind: str) -> Config:
     """``algo``'s published settings on hopper-``kind``, with 2 x 64 nets."""
     cfg = dataclasses.replace(Config(algo=algo), **{**preset_for(algo, kind, "hopper"),
@@ -63,7 +89,7 @@ def shrunk_config(algo: str, kind: str) -> Config:
     if algo == "edac":
         cfg = dataclasses.replace(cfg, num_members=10)  # 50 in the paper: too slow here
     if algo in LR_DECAY_ALGOS:
-        cfg = dataclasses.replace(cfg, lr_decay_steps=STEPS)  # as the program sets it
+        cfg = dataclasses.replace(cfg, lr_decay_steps=steps_for(algo))  # the program's rule
     return cfg
 
 
@@ -96,15 +122,16 @@ def write_report(report: dict) -> None:
 
 
 def train_and_score(cfg: Config, host: dict) -> tuple[float, dict]:
-    """``STEPS`` updates of one seed on the transition dict ``host``, then the deterministic
-    policy's normalised score over 5 Hopper-v5 episodes, and a report."""
+    """``steps_for(cfg.algo)`` updates of one seed on the transition dict ``host``, then the
+    deterministic policy's normalised score over 5 Hopper-v5 episodes, and a report."""
     agent = make_agent(cfg, host["observations"].shape[1], host["actions"].shape[1], host)
     data = to_device(host, agent_batch_keys(agent))  # ReBRAC's with the next actions
     state = agent.init(jax.random.PRNGKey(0))
-    chunk = min(CHUNK, STEPS)
+    steps = steps_for(cfg.algo)
+    chunk = min(CHUNK, steps)
     run = jax.jit(lambda s: masked_update_n(agent, s, data, chunk, chunk))
     start = time.time()
-    for _ in range(STEPS // chunk):
+    for _ in range(steps // chunk):
         state, per_step = run(state)
     jax.block_until_ready(state)
     info = windows.reduce({k: np.asarray(v)[None] for k, v in per_step.items()}, chunk)
@@ -113,8 +140,9 @@ def train_and_score(cfg: Config, host: dict) -> tuple[float, dict]:
     result = evaluate(lambda obs: np.asarray(act(state.actor_params, obs[0]))[None],
                       "Hopper-v5", num_seeds=1, num_episodes=5, seed=1)
     score = float(normalized_score("hopper", np.mean(result.returns)))
-    report = {"algo": cfg.algo, "steps": STEPS, "score": round(score, 2),
-              "train_seconds": round(train_s, 1), "ms_per_update": round(1e3 * train_s / STEPS, 2),
+    report = {"algo": cfg.algo, "steps": steps, "score": round(score, 2),
+              "train_seconds": round(train_s, 1),
+              "ms_per_update": round(1e3 * train_s / steps, 2),
               "num_members": cfg.num_members,
               # the last chunk's metrics the agent has (BC: no critic)
               **{f"final_{k}": float(info[k][0]) for k in ("critic_loss", "q_mean", "actor_loss")
