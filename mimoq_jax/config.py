@@ -190,7 +190,8 @@ DATASET_KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 # itself, on every dataset) under the dataset's.
 _AN2021 = "An et al. 2021 (EDAC), appendix table of N and eta per D4RL MuJoCo dataset"
 _CORL_CQL = ("Kumar et al. 2020 CQL(H), settings of CORL's D4RL MuJoCo configs "
-             "(alpha 10, 10 actions, no Lagrange, policy lr 3e-5, no entropy backup)")
+             "(alpha 10, 10 actions, no Lagrange, policy lr 3e-5, no entropy backup, "
+             "states normalised)")
 _BAI2022 = ("Bai et al. 2022 (PBRL), authors' MuJoCo settings: N 10, beta_in 0.01, beta_ood "
             "5 -> 1 over 50k steps, policy lr 1e-4")
 _BAI2022_DECAY = (_BAI2022 + "; then divided by 1.01 per 1000 steps down to 0.2 (the authors "
@@ -296,12 +297,12 @@ PRESETS: dict[str, dict[str, dict]] = {
         "*": {"num_members": 2, "beta": 0.0, "policy_freq": 1, "entropy_bonus": False,
               "actor_lr": 3e-5, "alpha_lr": 3e-5, "critic_lr": 3e-4, "cql_alpha": 10.0,
               "cql_num_actions": 10, "cql_lagrange": False, "cql_temperature": 1.0,
-              "reason": _CORL_CQL},
+              "normalize_states": True, "reason": _CORL_CQL},
         **{kind: {"reason": _CORL_CQL} for kind in DATASET_KINDS},
-        **{f"hopper-{kind}": {"normalize_rewards": True,
-                              "reason": _CORL_CQL + "; its hopper configs also scale rewards "
-                                        "by 1000 / the dataset's return range"}
-           for kind in DATASET_KINDS},
+        # of CORL's 18 MuJoCo CQL configs only hopper/medium_v2 scales the rewards
+        "hopper-medium": {"normalize_rewards": True,
+                          "reason": _CORL_CQL + "; its hopper-medium config alone also "
+                                    "scales rewards by 1000 / the dataset's return range"},
     },
     "pbrl": {
         "*": {"num_members": 10, "beta": 0.0, "policy_freq": 1, "entropy_bonus": False,

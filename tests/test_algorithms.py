@@ -28,7 +28,8 @@ from mimoq_jax.networks import tile_members
 from tests.random_data import as_batch, random_transitions
 
 OBS, ACT, B, K = 5, 2, 8, 3
-SMALL = dict(hidden_dims=(16,), actor_hidden_dims=(16,), batch_size=B, num_members=K)
+SMALL = dict(hidden_dims=(16,), actor_hidden_dims=(16,), batch_size=B, num_members=K,
+             normalize_states=False, normalize_rewards=False)  # the updates on raw batches
 # The SAC family (one SACAgent, each with its own critic step), each with a scalar to sweep.
 SWEEP = {"mimoq": "beta", "sac_n": "beta", "edac": "eta", "cql": "cql_alpha",
          "pbrl": "pbrl_beta_in"}
@@ -115,6 +116,12 @@ def test_every_preset_validates_and_names_its_source():
     assert preset_for("edac", "medium", "hopper")["num_members"] == 50
     assert preset_for("edac", "medium-expert", "walker2d")["eta"] == 5.0
     assert preset_for("cql", "medium")["actor_lr"] == 3e-5
+    # CORL's CQL normalises states on every MuJoCo set and scales rewards on hopper-medium only
+    assert all(preset_for("cql", kind, env)["normalize_states"] for kind in DATASET_KINDS
+               for env in ("halfcheetah", "hopper", "walker2d"))
+    assert [kind for kind in DATASET_KINDS for env in ("halfcheetah", "hopper", "walker2d")
+            if preset_for("cql", kind, env).get("normalize_rewards")] == ["medium"]
+    assert preset_for("cql", "medium", "hopper")["normalize_rewards"]
     assert preset_for("pbrl", "expert")["pbrl_ood_start"] == 2.0
     assert preset_for("mimoq", "expert", preset="qscaled") == {
         "num_members": 10, "beta": 1.0, "beta_q_scaled": True, "entropy_bonus": False}

@@ -27,7 +27,8 @@ from mimoq_jax.networks import sample_action, tile_members
 from tests.random_data import as_batch, random_transitions
 
 OBS, ACT, B, K = 4, 2, 6, 3
-SMALL = dict(hidden_dims=(16,), actor_hidden_dims=(16,), batch_size=B, num_members=K)
+SMALL = dict(hidden_dims=(16,), actor_hidden_dims=(16,), batch_size=B, num_members=K,
+             normalize_states=False, normalize_rewards=False)  # the updates on raw batches
 
 
 def small(algo: str, **overrides) -> Config:
