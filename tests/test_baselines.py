@@ -501,7 +501,8 @@ def test_data_stats_are_the_datasets_numbers():
 def test_transforms_off_leave_the_mimoq_family_bit_identical(algo):
     # The same program, op for op, as an agent that never saw the data.
     data = episodes()
-    cfg = dataclasses.replace(config(algo), cql_num_actions=2, pbrl_num_ood_actions=2)
+    cfg = dataclasses.replace(config(algo), cql_num_actions=2, pbrl_num_ood_actions=2,
+                              normalize_states=False, normalize_rewards=False)  # CQL's on
     plain, given = make_agent(cfg, OBS, ACT), make_agent(cfg, OBS, ACT, data)
     key, batch = jax.random.PRNGKey(1), batch_of(data, 0)
     state = jax.eval_shape(plain.init, key)
@@ -517,7 +518,8 @@ def test_reward_scaling_reaches_a_mimoq_family_agent(algo):
     # With normalize_rewards on, a SAC-family agent's update is, op for op, its plain
     # update of the batch whose rewards were scaled by hand.
     data = episodes()
-    cfg = dataclasses.replace(config(algo), cql_num_actions=2)
+    cfg = dataclasses.replace(config(algo), cql_num_actions=2, normalize_states=False,
+                              normalize_rewards=False)  # CQL's preset normalises states
     scaled = make_agent(dataclasses.replace(cfg, normalize_rewards=True), OBS, ACT, data)
     plain = make_agent(cfg, OBS, ACT)
     scale = scaled.stats.reward_scale  # the dataset's (test_data_stats_are_...)
