@@ -25,6 +25,7 @@ from mimoq_jax.errors import UserError
 
 # A checkpoint's file name (``CheckpointManager.path``), the one pattern every reader uses.
 CHECKPOINT_NAME = re.compile(r"^ckpt_(\d{10})\.npz$")
+SET_ASIDE_SUFFIX = ".corrupt"  # a checkpoint that did not load, renamed out of the names
 _ARRAY = "aux_"  # prefix of the side arrays' names in the file
 
 
@@ -131,12 +132,14 @@ class CheckpointManager:
             return
         for step in self.steps():
             self.path(step).unlink(missing_ok=True)
-        for aside in self.directory.glob("ckpt_*.npz.corrupt"):
-            aside.unlink(missing_ok=True)
+        for p in self.directory.iterdir():
+            if (p.name.endswith(SET_ASIDE_SUFFIX)
+                    and CHECKPOINT_NAME.match(p.name[:-len(SET_ASIDE_SUFFIX)])):
+                p.unlink(missing_ok=True)
 
     def set_aside(self, step: int) -> Path:
         """Rename the checkpoint of ``step`` out of the checkpoint names (kept for a look)."""
         path = self.path(step)
-        aside = path.with_name(path.name + ".corrupt")
+        aside = path.with_name(path.name + SET_ASIDE_SUFFIX)
         os.replace(path, aside)
         return aside
