@@ -46,6 +46,9 @@ flags.DEFINE_bool("quick", False, "A subset (K = 1, 10; S = 1, 2; fewer repeats 
 flags.DEFINE_string("json", None, "Write every figure to this JSON file.")
 flags.DEFINE_string("plot", None, "Write the benchmark figure to this PNG file.")
 flags.DEFINE_list("sections", None, "Comparisons to run (default: all but algorithms).")
+flags.DEFINE_list("variants", None, "Critic variants of the throughput, end-to-end and "
+                  "forward sections, of mimo-tile, mimo-split, ensemble (default: all); the "
+                  "ensemble, whose K = 1 is the dense-net baseline, is always added.")
 flags.DEFINE_list("ks", None, "Ensemble sizes K (default 1,2,5,10,20,50; quick 1,10); "
                   "K = 1, the single-network baseline, is always added.")
 flags.DEFINE_integer("repeats", None, "Timed repeats per figure (default 5; quick 3).")
@@ -99,13 +102,15 @@ def settings_from_flags():
     """Flags over the quick / full defaults; every count refused below 1 (and
     ``--min_time`` below 0; 0 times each repeat once) before anything is measured."""
     from experiments.benchmarking import SECTIONS, resolve
+    from experiments.benchmarking.settings import VARIANT_NAMES
     overrides = {name: getattr(FLAGS, name) for name in PASSED}
     for name in PASSED:
         value = overrides[name]
         if value is not None and (value < 0 if name == "min_time" else value < 1):
             raise UserError(f"--{name} must be {'>= 0' if name == 'min_time' else '>= 1'}, "
                             f"got {value}")
-    for name, known in (("sections", SECTIONS), ("algorithms", None)):
+    for name, known in (("sections", SECTIONS), ("algorithms", None),
+                        ("variants", VARIANT_NAMES)):
         if getattr(FLAGS, name) == []:  # --sections= : no section at all, not the default
             raise UserError(f"--{name}: empty; name one or more"
                             + (f" of {', '.join(known)}" if known else "")
@@ -116,10 +121,12 @@ def settings_from_flags():
                              else tuple(s.strip() for s in FLAGS.sections))
     overrides["algorithms"] = (None if FLAGS.algorithms is None
                                else tuple(a.strip() for a in FLAGS.algorithms))
+    overrides["variants"] = (None if FLAGS.variants is None
+                             else tuple(v.strip() for v in FLAGS.variants))
     try:
         return resolve(overrides, quick=FLAGS.quick)
-    except ValueError as e:
-        raise UserError(f"--sections: {e}") from None
+    except ValueError as e:  # the message starts with the setting's name
+        raise UserError(f"--{e}") from None
 
 
 def synthetic_dataset(data: dict, obs_dim: int, act_dim: int):

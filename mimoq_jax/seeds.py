@@ -71,14 +71,23 @@ def _axes_for(agent: Agent) -> TrainState:
     return state_axes(jax.eval_shape(agent.init, jax.random.PRNGKey(0)))
 
 
+# The jitted functions below are made once per (agent, size): agents are frozen, hashable
+# dataclasses, so a second ``train`` of an equal agent in the same process (a sweep of runs,
+# a resumed run, the test suite) finds the same jitted function and neither traces nor
+# compiles again. A fresh jax.jit per call would trace and lower every time, and compile
+# unless the persistent cache holds the executable.
+@functools.lru_cache(maxsize=None)
+def _jitted_init(agent: Agent, names: tuple[str, ...]) -> Callable:
+    init = lambda key, *values: agent.init(key, **dict(zip(names, values)))
+    return jax.jit(jax.vmap(init, in_axes=(0,) + (0,) * len(names),
+                            out_axes=_axes_for(agent)))
+
+
 def init_seeds(agent: Agent, keys: jax.Array, **hparams: jax.Array) -> TrainState:
     """One state per key: ``keys (S, 2)``; each hparam (``beta``, ``actor_lr``, ...) is
     ``(S,)`` -- a sweep is a seeds x values grid flattened into S."""
-    names = sorted(hparams)
-    init = lambda key, *values: agent.init(key, **dict(zip(names, values)))
-    return jax.jit(jax.vmap(init, in_axes=(0,) + (0,) * len(names),
-                            out_axes=_axes_for(agent)))(keys, *(jnp.asarray(hparams[n])
-                                                                for n in names))
+    names = tuple(sorted(hparams))
+    return _jitted_init(agent, names)(keys, *(jnp.asarray(hparams[n]) for n in names))
 
 
 def seed_keys(seed: int, num_seeds: int) -> jax.Array:
@@ -86,6 +95,15 @@ def seed_keys(seed: int, num_seeds: int) -> jax.Array:
     return jax.random.split(jax.random.PRNGKey(seed), num_seeds)
 
 
+@functools.lru_cache(maxsize=None)
+def one_seed_chunk(agent: Agent, size: int
+                   ) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, Metrics]]:
+    """``masked_update_n(agent, ., data, n_active, size)`` jitted for one un-seeded
+    state (the ``per_seed`` strategy's call)."""
+    return jax.jit(lambda s, d, n: masked_update_n(agent, s, d, n, size))
+
+
+@functools.lru_cache(maxsize=None)
 def vmapped_chunk(agent: Agent, size: int
                   ) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, Metrics]]:
     """``masked_update_n(agent, ., data, n_active, size)`` over seeds; one dataset, shared
@@ -98,12 +116,14 @@ def vmapped_chunk(agent: Agent, size: int
     return jax.jit(fn)
 
 
+@functools.lru_cache(maxsize=None)
 def vmapped_act(agent: Agent) -> Callable[[object, jax.Array], jax.Array]:
     """Deterministic actions for every seed: ``actor_params (S, ...)``, ``obs (S, E, o)``
     -> ``(S, E, a)``."""
     return jax.jit(jax.vmap(agent.act))
 
 
+@functools.lru_cache(maxsize=None)
 def vmapped_diagnostics(agent: Agent) -> Callable[[TrainState, dict, jax.Array], Metrics]:
     """``diagnostics`` over seeds on one shared batch; ``keys (S, 2)``."""
     return jax.jit(jax.vmap(agent.diagnostics, in_axes=(_axes_for(agent), None, 0)))
@@ -180,7 +200,6 @@ class SeedRunner:
             raise ValueError(f"unknown seed strategy {strategy!r}; expected auto, vmap or "
                              "per_seed")
         self.devices = list(devices) if devices is not None else jax.local_devices()
-        self._fns: dict[int, Callable] = {}
 
     def place(self, state: TrainState, data: dict) -> tuple[TrainState, Any]:
         """The seeded state and the dataset (a transition dict, host or device) where the
@@ -202,13 +221,9 @@ class SeedRunner:
         return placed[0] if self.strategy == "per_seed" else placed
 
     def _fn(self, size: int) -> Callable:
-        if size not in self._fns:
-            if self.strategy == "vmap":
-                self._fns[size] = vmapped_chunk(self.agent, size)
-            else:
-                self._fns[size] = jax.jit(
-                    lambda s, d, n: masked_update_n(self.agent, s, d, n, size))
-        return self._fns[size]
+        if self.strategy == "vmap":
+            return vmapped_chunk(self.agent, size)
+        return one_seed_chunk(self.agent, size)
 
     def chunk(self, state: TrainState, placed: Any, n_active: int, size: int
               ) -> tuple[TrainState, dict[str, np.ndarray]]:

@@ -43,8 +43,14 @@ def test_resolve_fills_defaults_and_keeps_overrides():
     assert s.ks == (1, 2, 10)  # the single-network baseline is always there
     assert s.chunk % Config.policy_freq == 0 and s.chunk >= 7  # whole actor periods
     assert s.seeds == (1, 2, 4, 8) and s.dataset_size == 1_000_000
-    with pytest.raises(ValueError, match="unknown sections"):
+    with pytest.raises(ValueError, match="sections: unknown"):
         resolve({"sections": ("throughput", "nope")})
+    assert s.variants == ("mimo-tile", "mimo-split", "ensemble")
+    # the ensemble (the K = 1 baseline) is always measured
+    assert resolve({"variants": ("mimo-tile",)}).variant_rows() == (
+        ("mimo-tile", "mimo", "tile"), ("ensemble", "ensemble", "tile"))
+    with pytest.raises(ValueError, match="variants: unknown"):
+        resolve({"variants": ("mimo-tile", "nope")})
 
 
 # -------------------------------------------------------------- seed candidates
@@ -138,8 +144,21 @@ def test_targets_are_decided_by_the_figures():
     assert {t["status"] for t in evaluate_targets({})} == {"SKIP"}
 
 
+def test_the_figure_of_a_run_without_the_cost_sections_is_written(tmp_path):
+    """Only the dispatch section (nothing on the K axes): the cost panels are left empty
+    instead of failing to scale a log axis with no data on it."""
+    from experiments.benchmarking.plot import write_plot
+    results = {"platform": {"backend": "cpu", "device_kind": "cpu", "threads_available": 2,
+                            "load_average_start": [0.5]},
+               "settings": {"batch_size": 8, "hidden": [8]},
+               "dispatch": {"K": 1, "rows": []}}
+    path = tmp_path / "bench.png"
+    write_plot(results, str(path))
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 # ------------------------------------------------------------------ the program
-def run_program(tmp_path, sections: str):
+def run_program(tmp_path, sections: str, variants: str | None = None):
     """One tiny run of the real program (K = 1, 2x8 nets): its stdout and its JSON; the
     report, the JSON and the figure are written."""
     json_path, plot_path = tmp_path / "bench.json", tmp_path / "bench.png"
@@ -152,14 +171,17 @@ def run_program(tmp_path, sections: str):
            "--repeats=1", "--chunk=2", "--min_time=0", "--seeds=1", "--seeds_k=1",
            "--seeds_chunk=2", "--hidden=8", "--batch_size=8", "--dataset_size=200",
            "--end_to_end_ks=1", "--end_to_end_chunk=2", "--end_to_end_chunks=1",
-           f"--sections={sections}", f"--json={json_path}", f"--plot={plot_path}"]
+           f"--sections={sections}", f"--json={json_path}", f"--plot={plot_path}",
+           *([f"--variants={variants}"] if variants else [])]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True,
                           timeout=1800)  # catches a hang only (a loaded machine is slow)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     results = json.loads(json_path.read_text())
     assert results["platform"]["device_count"] == os.cpu_count()  # the host was split
+    names = variants.split(",") + ["ensemble"] if variants else [
+        "mimo-tile", "mimo-split", "ensemble"]
     assert {(e["variant"], e["K"]) for e in results["throughput"]} == {
-        ("mimo-tile", 1), ("mimo-split", 1), ("ensemble", 1)}
+        (name, 1) for name in names}
     assert all(e["strategy"] == "per_seed" for e in results["throughput"])
     for marker in ("== full update", "== targets"):
         assert marker in proc.stdout
@@ -169,8 +191,9 @@ def run_program(tmp_path, sections: str):
 
 
 def test_program_smoke(tmp_path):
-    """The program end to end with one section: report, JSON and figure."""
-    run_program(tmp_path, "throughput")
+    """The program end to end with one section and one MIMO variant (the ensemble, the
+    baseline, comes with it): report, JSON and figure."""
+    run_program(tmp_path, "throughput", variants="mimo-tile")
 
 
 @pytest.mark.slow  # about a minute of compiling: every variant of three sections

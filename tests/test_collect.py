@@ -26,16 +26,16 @@ from mimoq_jax.errors import UserError
 from tests.conftest import REPO
 
 KINDS = DATASETS
-SIZE, TRAIN_STEPS, STOP = 2000, 3000, 1500
-ARGS = ["--env=hopper", f"--size={SIZE}", f"--train_steps={TRAIN_STEPS}", "--warmup=500",
-        "--eval_every=1000", "--eval_episodes=2", "--log_every=500",
-        "--checkpoint_every=1000", "--hidden=32,32", "--batch_size=64",
+SIZE, TRAIN_STEPS, STOP, LOG_EVERY = 2000, 1000, 500, 250
+ARGS = ["--env=hopper", f"--size={SIZE}", f"--train_steps={TRAIN_STEPS}", "--warmup=200",
+        "--eval_every=500", "--eval_episodes=2", f"--log_every={LOG_EVERY}",
+        "--checkpoint_every=500", "--hidden=32,32", "--batch_size=64",
         "--max_episode_steps=200", "--collect_envs=4"]
 ATTRS = ("env_id", "policy_step", "evaluation_return", "normalized_score", "seed", "version",
          "command", "medium_threshold", "medium_step", "made_by", "collect_id")
 # The same run as ARGS, in-process.
-OPTS = CollectOptions(env="hopper", size=SIZE, train_steps=TRAIN_STEPS, warmup=500,
-                      eval_every=1000, eval_episodes=2, log_every=500, checkpoint_every=1000,
+OPTS = CollectOptions(env="hopper", size=SIZE, train_steps=TRAIN_STEPS, warmup=200,
+                      eval_every=500, eval_episodes=2, log_every=LOG_EVERY, checkpoint_every=500,
                       hidden=(32, 32), batch_size=64, max_episode_steps=200, collect_envs=4)
 
 
@@ -69,7 +69,7 @@ def test_stop_then_resume_continues(collected):
     out = collected["second"]
     assert f"resumed from step {STOP}" in out
     assert f"{STOP} -> {TRAIN_STEPS} env steps" in out
-    assert "step 500/" not in out  # the first half is not trained again
+    assert f"step {LOG_EVERY}/" not in out  # the first half is not trained again
     with h5py.File(collected["dir"] / collected_filename("hopper-expert"), "r") as f:
         assert int(f.attrs["policy_step"]) == TRAIN_STEPS
 

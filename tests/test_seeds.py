@@ -6,6 +6,7 @@ compiled executables are shared, which keeps this file cheap).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pathlib
 import subprocess
@@ -17,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mimoq_jax import seeds
+from mimoq_jax.algorithms import make_agent
 from mimoq_jax.seeds import init_seeds, seed_keys, state_axes, vmapped_act, vmapped_chunk
 from tests.test_agent import ACT, AGENT, CHUNK, DEFAULT_LR, INIT, N_STEPS, OBS, make_data
 
@@ -135,6 +138,22 @@ def test_vmapped_act(seeded):
         np.testing.assert_allclose(np.asarray(acts[i]),
                                    np.asarray(AGENT.act(_seed(out, i).actor_params, obs[i])),
                                    rtol=1e-5, atol=1e-6)
+
+
+def test_an_equal_agent_gets_the_same_jitted_functions():
+    """Agents are hashable by value: a second agent of the same config (a second run in
+    the process) is handed the jitted functions, and so the executables, of the first."""
+    twin = make_agent(dataclasses.replace(AGENT.config), AGENT.obs_dim, AGENT.act_dim)
+    assert twin is not AGENT and twin == AGENT
+    for make in (lambda a: seeds.one_seed_chunk(a, N_STEPS),
+                 lambda a: seeds.vmapped_chunk(a, N_STEPS), seeds.vmapped_act,
+                 seeds.vmapped_diagnostics):
+        assert make(twin) is make(AGENT)
+    other = make_agent(dataclasses.replace(AGENT.config, batch_size=AGENT.config.batch_size
+                                           + 1), AGENT.obs_dim, AGENT.act_dim)
+    assert seeds.one_seed_chunk(other, N_STEPS) is not seeds.one_seed_chunk(AGENT, N_STEPS)
+    assert seeds.one_seed_chunk(AGENT, N_STEPS + 1) is not seeds.one_seed_chunk(AGENT,
+                                                                                N_STEPS)
 
 
 def test_sharded_equals_unsharded(sharded_run):

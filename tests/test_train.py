@@ -78,7 +78,8 @@ def test_bad_input_is_one_line_and_no_traceback(hopper_file, tmp_path):
         # the other programs, after train's cases (one program's flags at a time)
         "bench_ks_abc": (["benchmark", "--ks=abc"], "--ks: expected comma-separated integers"),
         "bench_ks_0": (["benchmark", "--ks=0"], "--ks: every value must be >= 1"),
-        "bench_sections": (["benchmark", "--sections=foo"], "unknown sections ['foo']"),
+        "bench_sections": (["benchmark", "--sections=foo"], "--sections: unknown ['foo']"),
+        "bench_variants": (["benchmark", "--variants=tile"], "--variants: unknown ['tile']"),
         "collect_env": (["collect", "--env=ant"], "--env=ant: value should be one of"),
     }
     argvs = [argv if argv[0] in ("benchmark", "collect") or any(

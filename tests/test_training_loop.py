@@ -215,10 +215,8 @@ def test_a_chunk_runs_its_first_n_active_steps_only():
     a = agent()
     data = to_device(random_action_dataset("Hopper-v5", 200, seed=0))
     state = a.init(jax.random.PRNGKey(0))
-    want_state, want = jax.jit(lambda s: seeds.masked_update_n(
-        a, s, data, np.int32(5), 5))(state)
-    got_state, per_step = jax.jit(lambda s: seeds.masked_update_n(
-        a, s, data, np.int32(5), 8))(state)
+    want_state, want = seeds.one_seed_chunk(a, 5)(state, data, np.int32(5))
+    got_state, per_step = seeds.one_seed_chunk(a, 8)(state, data, np.int32(5))
     jax.tree.map(np.testing.assert_array_equal, got_state, want_state)
     assert per_step.keys() == want.keys() and "nonfinite" in want
     for k in want:

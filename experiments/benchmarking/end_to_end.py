@@ -11,7 +11,7 @@ import numpy as np
 
 from experiments.benchmarking import profiling
 from experiments.benchmarking.fixtures import variant_config
-from experiments.benchmarking.settings import VARIANTS, Settings
+from experiments.benchmarking.settings import Settings
 from experiments.benchmarking.timing import log
 from mimoq_jax.config import Config
 
@@ -36,7 +36,7 @@ def run_end_to_end(settings: Settings, data: dict[str, np.ndarray], train_loop: 
     chunk = settings.end_to_end_chunk
     steps = (settings.end_to_end_chunks + 1) * chunk
     entries = []
-    for name, critic, batching in VARIANTS:
+    for name, critic, batching in settings.variant_rows():
         for k in settings.end_to_end_ks:
             config = variant_config(settings, critic, batching, k)
             with tempfile.TemporaryDirectory(prefix="mimoq-bench-run-") as folder:

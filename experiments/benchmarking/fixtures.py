@@ -103,8 +103,7 @@ class TrainPath:
         the un-vmapped per-seed function on its first device, or the vmapped one."""
         n = np.int32(num_steps)
         if self.runner.strategy == "per_seed":
-            fn = jax.jit(lambda s, d, n: seeds_lib.masked_update_n(self.agent, s, d, n,
-                                                                  num_steps))
+            fn = seeds_lib.one_seed_chunk(self.agent, num_steps)
             row = jax.device_put(seeds_lib.unstack(self.state, 0), self.runner.devices[0])
             return timed_compile(fn, row, self.placed[0], n)
         return timed_compile(seeds_lib.vmapped_chunk(self.agent, num_steps), self.state,

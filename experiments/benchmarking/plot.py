@@ -32,32 +32,41 @@ def _per_variant(ax, rows, value, ks, **kw):
 
 def _cost_panels(axes, results):
     entries, loop = results.get("throughput") or [], results.get("end_to_end") or []
-    ks = sorted({e["K"] for e in entries}) or [1]
-    ax = axes[0]
-    _per_variant(ax, entries, lambda e: e["cost_vs_single"], ks)
-    ax.plot(ks, ks, color="grey", ls=":", lw=1, label="linear in K")
-    ax.axhline(1.0, color="black", lw=0.6)
-    _log_axes(ax, ks)
-    ax.set(title="full update time / one dense net", xlabel="ensemble size K")
-    ax.legend(fontsize=7)
+    loop = [e for e in loop if e["ms_per_update"]]
+    ks = sorted({e["K"] for e in entries} | {e["K"] for e in loop}) or [1]
+    # A run without the throughput (or training-loop) section leaves its panels empty: a
+    # log axis with nothing on it but the reference lines cannot be scaled.
+    if entries:
+        ax = axes[0]
+        _per_variant(ax, entries, lambda e: e["cost_vs_single"], ks)
+        ax.plot(ks, ks, color="grey", ls=":", lw=1, label="linear in K")
+        ax.axhline(1.0, color="black", lw=0.6)
+        _log_axes(ax, ks)
+        ax.set(title="full update time / one dense net", xlabel="ensemble size K")
+        ax.legend(fontsize=7)
+        ax = axes[2]
+        _per_variant(ax, entries, lambda e: e["memory"]["temp_vs_single"], ks)
+        ax.axhline(1.0, color="black", lw=0.6)
+        _log_axes(ax, ks)
+        ax.set(title="XLA temporary bytes of the update / one dense net",
+               xlabel="ensemble size K")
+        ax.legend(fontsize=7)
+    else:
+        axes[0].set_axis_off()
+        axes[2].set_axis_off()
+    if not entries and not loop:
+        axes[1].set_axis_off()
+        return
     ax = axes[1]
     _per_variant(ax, entries, lambda e: e["ms_per_update"]["median"], ks)
     for variant, (color, marker, _) in STYLES.items():
-        pts = sorted((e["K"], e["ms_per_update"]) for e in loop
-                     if e["variant"] == variant and e["ms_per_update"])
+        pts = sorted((e["K"], e["ms_per_update"]) for e in loop if e["variant"] == variant)
         if pts:
             ax.plot(*zip(*pts), color=color, marker=marker, ls="none", mfc="none", ms=11)
     ax.plot([], [], color="black", marker="o", mfc="none", ls="none", ms=11,
             label="training loop (open)")
     _log_axes(ax, ks)
     ax.set(title="ms per update (filled: bench; open: training loop)",
-           xlabel="ensemble size K")
-    ax.legend(fontsize=7)
-    ax = axes[2]
-    _per_variant(ax, entries, lambda e: e["memory"]["temp_vs_single"], ks)
-    ax.axhline(1.0, color="black", lw=0.6)
-    _log_axes(ax, ks)
-    ax.set(title="XLA temporary bytes of the update / one dense net",
            xlabel="ensemble size K")
     ax.legend(fontsize=7)
 

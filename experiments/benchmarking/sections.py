@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from experiments.benchmarking import profiling
 from experiments.benchmarking.fixtures import (TrainPath, build_agent, fresh_state,
                                                variant_config)
-from experiments.benchmarking.settings import VARIANTS, Settings
+from experiments.benchmarking.settings import Settings
 from experiments.benchmarking.timing import (Runner, chain, log, measure, ms_summary,
                                              rate_summary, timed_compile)
 from mimoq_jax.data.replay import sample_batch
@@ -45,7 +45,7 @@ def run_throughput(settings: Settings, data: dict) -> list[dict[str, Any]]:
     """Every variant at every K, one seed, through the training path: compile (with XLA's
     FLOPs and memory), then all of them timed interleaved."""
     entries, runners, placed = [], [], None
-    for name, critic, batching in VARIANTS:
+    for name, critic, batching in settings.variant_rows():
         for k in settings.ks:
             agent = variant_agent(settings, critic, batching, k)
             path = TrainPath(agent, data, placed=placed)
@@ -128,7 +128,7 @@ def run_forward(settings: Settings, data: dict) -> list[dict[str, Any]]:
     """The K-head critic forward alone, as the critic target uses it (tile / ensemble:
     every head on the B rows; split: each head on its B / K), ``reps`` chained per call."""
     reps, entries, runners = 10, [], []
-    for name, critic_kind, batching in VARIANTS:
+    for name, critic_kind, batching in settings.variant_rows():
         for k in settings.ks:
             config = variant_config(settings, critic_kind, batching, k)
             critic, b = make_critic(critic_kind, settings.hidden, k), config.batch_size

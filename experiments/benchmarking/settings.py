@@ -14,6 +14,9 @@ DEFAULT_SECTIONS = ("throughput", "end_to_end", "forward", "argmin", "seeds", "d
 # name, critic, batching
 VARIANTS = (("mimo-tile", "mimo", "tile"), ("mimo-split", "mimo", "split"),
             ("ensemble", "ensemble", "tile"))
+VARIANT_NAMES = tuple(v[0] for v in VARIANTS)
+# The naive ensemble is always measured: at K = 1 it is the dense net every ratio divides by.
+BASELINE_VARIANT = "ensemble"
 
 FULL: dict[str, Any] = {
     "ks": (1, 2, 5, 10, 20, 50), "repeats": 5, "chunk": 50, "min_time": 1.0,
@@ -49,6 +52,8 @@ class Settings:
     algorithms: tuple[str, ...] | None
     algorithm_steps: int
     sections: tuple[str, ...]
+    # The critic variants measured (names of ``VARIANTS``), the baseline always among them.
+    variants: tuple[str, ...] = VARIANT_NAMES
     batch_size: int = 256
     hidden: tuple[int, ...] = (256, 256, 256)
     obs_dim: int = 11
@@ -56,6 +61,10 @@ class Settings:
     dataset_size: int = 1_000_000
     quick: bool = False
     policy_freq: int = Config.policy_freq
+
+    def variant_rows(self) -> tuple[tuple[str, str, str], ...]:
+        """``(name, critic, batching)`` of the measured variants, in ``VARIANTS`` order."""
+        return tuple(v for v in VARIANTS if v[0] in self.variants)
 
 
 def _whole_periods(steps: int, period: int) -> int:
@@ -71,13 +80,18 @@ def resolve(overrides: Mapping[str, Any], quick: bool = False) -> Settings:
     sections = tuple(values.pop("sections", None) or DEFAULT_SECTIONS)
     unknown = set(sections) - set(SECTIONS)
     if unknown:
-        raise ValueError(f"unknown sections {sorted(unknown)}; known: {SECTIONS}")
+        raise ValueError(f"sections: unknown {sorted(unknown)}; known: {SECTIONS}")
     period = Config.policy_freq
     ints = lambda vs: tuple(int(v) for v in vs)
     chunk = _whole_periods(values.pop("chunk"), period)
     dispatch = values.pop("dispatch_steps") or chunk
     algorithms = values.pop("algorithms", None)
+    variants = set(values.pop("variants", None) or VARIANT_NAMES) | {BASELINE_VARIANT}
+    unknown = variants - set(VARIANT_NAMES)
+    if unknown:
+        raise ValueError(f"variants: unknown {sorted(unknown)}; known: {VARIANT_NAMES}")
     return Settings(
+        variants=tuple(v for v in VARIANT_NAMES if v in variants),
         ks=tuple(sorted(set(ints(values.pop("ks"))) | {1})), chunk=chunk,
         seeds=ints(values.pop("seeds")), argmin_ks=ints(values.pop("argmin_ks")),
         end_to_end_ks=ints(values.pop("end_to_end_ks")),
