@@ -4,10 +4,10 @@
 
 On Hopper-v5 data of uniformly random actions made here (``MIMOQ_ALGO_DATA`` transitions,
 default 100k), each algorithm -- its published settings for hopper-random, shrunk to fit a
-2-core CPU: 2 x 64 nets, EDAC with N = 10 instead of 50, one seed, ``MIMOQ_ALGO_STEPS``
-gradient steps (default 10k; ``ALGO_STEPS`` below for the exceptions) -- must end at least
-2 normalised points above the normalised return of the data's own episodes (deterministic
-policy, 5 episodes). The bar is low because random data is the hardest D4RL kind for every
+2-core CPU: 2 x 64 nets (PBRL and CQL 2 x 32), EDAC with N = 10 instead of 50, one seed,
+``MIMOQ_ALGO_STEPS`` gradient steps (default 10k; ``ALGO_STEPS`` below for the exceptions)
+-- must end at least 2 normalised points above the normalised return of the data's own
+episodes (deterministic policy, 5 episodes). The bar is low because random data is the hardest D4RL kind for every
 method (CQL 10.8, EDAC 25.3, PBRL 31.6, TD3+BC 8.5, IQL ~7.9 normalised after 1-3M steps
 in their papers). TD3-BC and IQL run with their transforms (state normalisation, reward
 scaling) read from that data, IQL's actor-lr cosine over the check's own steps; ReBRAC at
@@ -52,9 +52,14 @@ DEFAULT_STEPS = 10_000
 # overrides every check's):
 ALGO_STEPS: dict[str, int] = {
     # PBRL regresses each of its 10 heads on 20 OOD actions per state besides the data
-    # (21 x 256 rows per head per update): 82 ms per update on one core here at 2 x 64, so
-    # 10k updates (~14 min) do not fit the slow set's time; 5k trained in 408 s.
-    "pbrl": 5_000,
+    # (21 x 256 rows per head per update): 79-82 ms per update on one core here at 2 x 64,
+    # so its 10k run at that size (~14 min) would not fit; 5k of them scored 2.92, a miss.
+    # At 2 x 32 (``ALGO_HIDDEN``) an update is 31-35 ms and 10k scored 4.05 in 364 s.
+    "pbrl": 10_000,
+    # CQL's policy learns at its published 3e-5, a tenth of its critic's rate. At 2 x 32
+    # (11 ms per update here) one run evaluated every 10k scored 2.11, 1.92, 2.02, 2.27 at
+    # 10k-40k, then 6.82 at 50k and 7.12 at 60k; 2 x 64 at 10k scored 2.13-2.18.
+    "cql": 50_000,
     # IQL's policy is advantage-weighted regression on the data's actions: at 10k updates
     # it scored 2.17 (2.03 with CORL's state normalisation in place of the authors' reward
     # scaling), at 30k 2.07, below BC of the same data (3.39); at 100k 6.87 (2.3 ms per
@@ -62,6 +67,9 @@ ALGO_STEPS: dict[str, int] = {
     # its actor-lr cosine spans the check's steps either way.
     "iql": 100_000,
 }
+# Checks on nets other than the default 2 x 64, and why: the bar is a score, so a check
+# may shrink its nets as far as the method still clears it.
+ALGO_HIDDEN: dict[str, tuple[int, ...]] = {"pbrl": (32, 32), "cql": (32, 32)}  # their cost
 STEPS_OVERRIDE = os.environ.get("MIMOQ_ALGO_STEPS")
 DATA_SIZE = int(os.environ.get("MIMOQ_ALGO_DATA", 100_000))
 CHUNK = 1000
@@ -82,10 +90,12 @@ def steps_for(algo: str) -> int:
 
 
 def shrunk_config(algo: str, kind: str) -> Config:
-    """``algo``'s published settings on hopper-``kind``, with 2 x 64 nets."""
+    """``algo``'s published settings on hopper-``kind``, with 2 x 64 nets (``ALGO_HIDDEN``
+    for the exceptions)."""
+    hidden = ALGO_HIDDEN.get(algo, (64, 64))
     cfg = dataclasses.replace(Config(algo=algo), **{**preset_for(algo, kind, "hopper"),
-                                                    "hidden_dims": (64, 64),
-                                                    "actor_hidden_dims": (64, 64)})
+                                                    "hidden_dims": hidden,
+                                                    "actor_hidden_dims": hidden})
     if algo == "edac":
         cfg = dataclasses.replace(cfg, num_members=10)  # 50 in the paper: too slow here
     if algo in LR_DECAY_ALGOS:

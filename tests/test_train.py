@@ -123,16 +123,16 @@ def test_default_folders_keep_demo_and_real_data_apart():
 
 
 def test_demo_with_two_intervals_and_nothing_else(tmp_path):
-    """``--steps=400 --eval_every=200`` and no other flag: the demo runs, evaluates at
-    200 and 400, compares with the data and writes its learning curve. (A short run: what
+    """``--steps=100 --eval_every=50`` and no other flag: the demo runs, evaluates at
+    50 and 100, compares with the data and writes its learning curve. (A short run: what
     is checked is the program's output, not learning.)"""
     out = tmp_path / "demo"
-    proc = run_train("--steps=400", "--eval_every=200", f"--out={out}", timeout=600)
+    proc = run_train("--steps=100", "--eval_every=50", f"--out={out}", timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     first = proc.stdout.splitlines()[0]
     assert first.startswith("demo:") and "--env=" in first
     evals = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in evals] == [200, 400]
+    assert [r["step"] for r in evals] == [50, 100]
     assert "the demo data's own episodes score 4.1" in proc.stdout
     assert (out / "learning_curves.png").stat().st_size > 10_000  # plot's name too
     config = json.loads((out / "config.json").read_text())
@@ -140,7 +140,7 @@ def test_demo_with_two_intervals_and_nothing_else(tmp_path):
     # the settings the run used: the demo's where no flag was given, not the defaults
     assert {k: config["flags"][k] for k in ("steps", "eval_every", "eval_episodes",
                                             "checkpoint_every")} == {
-        "steps": 400, "eval_every": 200, "eval_episodes": 5, "checkpoint_every": 5000}
+        "steps": 100, "eval_every": 50, "eval_episodes": 5, "checkpoint_every": 5000}
     assert "Traceback" not in proc.stderr
     assert "nan" not in proc.stdout.lower()  # no "nan upd/s" before a chunk is timed
     for path in out.rglob("*.json*"):  # strict JSON, every line of every file
