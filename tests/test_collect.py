@@ -35,8 +35,9 @@ ATTRS = ("env_id", "policy_step", "evaluation_return", "normalized_score", "seed
          "command", "medium_threshold", "medium_step", "made_by", "collect_id")
 # The same run as ARGS, in-process.
 OPTS = CollectOptions(env="hopper", size=SIZE, train_steps=TRAIN_STEPS, warmup=200,
-                      eval_every=500, eval_episodes=2, log_every=LOG_EVERY, checkpoint_every=500,
-                      hidden=(32, 32), batch_size=64, max_episode_steps=200, collect_envs=4)
+                      eval_every=500, eval_episodes=2, log_every=LOG_EVERY,
+                      checkpoint_every=500, hidden=(32, 32), batch_size=64,
+                      max_episode_steps=200, collect_envs=4)
 
 
 def run_collect(*args, env):
