@@ -10,8 +10,9 @@ default 100k), each algorithm -- its published settings for hopper-random, shrun
 episodes (deterministic policy, 5 episodes). The bar is low because random data is the
 hardest D4RL kind for every method (CQL 10.8, EDAC 25.3, PBRL 31.6, TD3+BC 8.5, IQL ~7.9
 normalised after 1-3M steps in their papers). TD3-BC and IQL run with their transforms
-(state normalisation, reward scaling) read from that data, IQL's actor-lr cosine over the check's own steps; ReBRAC at
-its published batch of 1024, its batches carrying the data's next actions.
+(state normalisation, reward scaling) read from that data, IQL's actor-lr cosine over the
+check's own steps; ReBRAC at its published batch of 1024, its batches carrying the data's
+next actions.
 
 What this bar does not say (measured 2026-12-18, one core, this data and evaluation): the
 policy that always outputs the zero action scores 5.32, and BC of the data's random
