@@ -37,6 +37,8 @@ HELP = {
     "argmin_backward": "actor gradient through the arg-min head only",
     "tau": "Polyak rate of the target critic",
     "action_clip_eps": "dataset actions clipped into (-1+eps, 1-eps) before atanh",
+    "bc_term": "what beta weighs: likelihood (log pi(a|s), the paper's) or squashed_mean "
+               "(-||a - tanh(mean)||^2 / 2, not in the paper)",
     "target_action_std": "a probe: std of the target's a' draw as a fraction of the "
                          "policy's (1: a' ~ pi, the paper's; 0: the policy's mode)",
 }

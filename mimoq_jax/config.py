@@ -14,6 +14,7 @@ from typing import Literal, get_args
 
 CriticKind = Literal["mimo", "ensemble"]
 Batching = Literal["tile", "split"]
+BCTerm = Literal["likelihood", "squashed_mean"]
 # Every algorithm the harness can train; ``mimoq_jax.algorithms`` maps each to its agent.
 Algo = Literal["mimoq", "sac_n", "edac", "cql", "pbrl", "bc", "td3_bc", "iql", "rebrac"]
 ALGORITHMS: tuple[str, ...] = get_args(Algo)
@@ -59,6 +60,13 @@ class Config:
     log_std_min: float = -5.0
     log_std_max: float = 2.0
     action_clip_eps: float = 1e-6  # dataset actions clipped into (-1+eps, 1-eps) before atanh
+    # What beta weighs in the actor loss. "likelihood" (the paper's): log pi(a|s) of the
+    # dataset action under the tanh-Gaussian policy, whose std the data's spread then
+    # sets. "squashed_mean" (not in the paper): log N(a; tanh(mean(s)), I) =
+    # -||a - tanh(mean(s))||^2 / 2 + const, a likelihood with the std left out, so the
+    # std is the temperature's and the critic's to set and an action at the bound counts
+    # at most 2 per coordinate (BUILD_NOTES, "MIMO-Q on the mixed sets").
+    bc_term: BCTerm = "likelihood"
     # Not in the paper: a LayerNorm after every hidden ReLU of the critic (shared scale and
     # offset across MIMO members; per member in an ensemble), as ReBRAC's and RLPD's
     # critics. It bounds how far Q can extrapolate, which stops the min-over-heads backup
@@ -114,6 +122,9 @@ class Config:
         """Refuse settings that cannot run, with a message naming the field."""
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {', '.join(ALGORITHMS)}; got {self.algo!r}")
+        if self.bc_term not in get_args(BCTerm):
+            raise ValueError(f"bc_term must be one of {', '.join(get_args(BCTerm))}, got "
+                             f"{self.bc_term!r}")
         if self.batching not in ("tile", "split"):
             raise ValueError(f"batching must be 'tile' or 'split', got {self.batching!r}")
         if self.num_members < 1:
@@ -464,7 +475,9 @@ def method_summary(config: Config) -> str:
     extras = ([] if not c.critic_layer_norm else ["LayerNorm critic"]) + (
         [] if not c.alpha_max else [f"alpha <= {c.alpha_max:g}"]) + (
         [] if c.action_clip_eps == default_clip
-        else [f"likelihood actions clipped at 1 - {c.action_clip_eps:g}"])
+        else [f"likelihood actions clipped at 1 - {c.action_clip_eps:g}"]) + (
+        [] if c.bc_term == "likelihood"
+        else ["beta weighs -||a - tanh(mean)||^2 / 2, the std left out"])
     added = f", {', '.join(extras)} (not in the paper)" if extras else ""
     if c.beta_q_scaled:
         form = "the project's variant, not the paper's method"

@@ -20,7 +20,7 @@ import numpy as np
 # the steps that skip the actor, so they are averaged over the steps that ran it only. An
 # agent whose actor steps every update (BC, IQL) has ``policy_updated = 1`` throughout.
 ACTOR_METRICS = ("actor_loss", "alpha_loss", "entropy", "log_likelihood_data",
-                 "log_likelihood_gauss", "log_likelihood_jacobian", "q_pi_min",
+                 "log_likelihood_gauss", "log_likelihood_jacobian", "bc_term", "q_pi_min",
                  "beta_effective", "td3bc_lambda", "td3bc_bc_loss", "td3bc_q_pi",
                  "rebrac_lambda", "rebrac_bc", "rebrac_q_pi")
 MAX_METRICS = ("q_abs_max",)

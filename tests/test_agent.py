@@ -42,8 +42,8 @@ CHUNK = jax.jit(lambda state, data: seeds.masked_update_n(AGENT, state, data, N_
 DEFAULT_LR = np.float32(CFG.critic_lr)
 # The metrics of MIMO-Q's actor / temperature step (zeros on the steps that skip it).
 ACTOR_STEP_METRICS = ("actor_loss", "alpha_loss", "entropy", "log_likelihood_data",
-                      "log_likelihood_gauss", "log_likelihood_jacobian", "q_pi_min",
-                      "beta_effective")
+                      "log_likelihood_gauss", "log_likelihood_jacobian", "bc_term",
+                      "q_pi_min", "beta_effective")
 
 
 def chunk_means(state: TrainState, data: dict) -> tuple[TrainState, dict]:

@@ -103,6 +103,47 @@ def test_actor_step_reports_the_two_parts_and_the_bound_holds_alpha():
     assert float(jnp.exp(s.log_alpha)) > 1.5  # the same steps, unbounded
 
 
+def test_squashed_mean_term_is_the_mse_to_tanh_mean_and_leaves_the_std_to_the_rest():
+    """``bc_term="squashed_mean"``: the actor loss is ``alpha log pi(a~|s) - min_k Q +
+    beta ||a - tanh(mean)||^2 / 2``, re-derived here from the same draw; with the Q and
+    entropy terms switched off (beta huge against them is not enough: alpha = 0 and the
+    critic's gradient zeroed) the data term gives the log-std no gradient at all, where
+    the paper's likelihood does."""
+    b = batch()
+    b["actions"] = b["actions"].at[0].set(1.0)  # an action at the bound: weighs <= 2 / coord
+    cfg = dataclasses.replace(TINY, bc_term="squashed_mean", beta=3.0, init_alpha=0.5)
+    agent = make_agent(cfg, OBS, ACT)
+    state = agent.init(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(7)
+    _, info = jax.jit(agent.actor_step)(state, b, key)
+    mean, log_std = agent.actor.apply(state.actor_params, b["observations"])
+    bc = -0.5 * np.sum((np.asarray(b["actions"]) - np.tanh(np.asarray(mean))) ** 2, -1)
+    assert bc.min() >= -2.0 * ACT
+    np.testing.assert_allclose(float(info["bc_term"]), bc.mean(), rtol=1e-5)
+    # The rest of the loss is the likelihood form's: the same draw, the same Q, alpha.
+    paper = make_agent(dataclasses.replace(cfg, bc_term="likelihood"), OBS, ACT)
+    _, p_info = jax.jit(paper.actor_step)(state, b, key)
+    rest = float(p_info["actor_loss"]) + 3.0 * float(p_info["log_likelihood_data"])
+    np.testing.assert_allclose(float(info["actor_loss"]), rest - 3.0 * bc.mean(),
+                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(float(info["log_likelihood_data"]),
+                               float(p_info["log_likelihood_data"]), rtol=1e-5)
+
+    def data_term_grad(agent_):
+        def term(actor_params):
+            m, ls = agent_.actor.apply(actor_params, b["observations"])
+            if agent_.config.bc_term == "squashed_mean":
+                return jnp.mean(-0.5 * jnp.sum((b["actions"] - jnp.tanh(m)) ** 2, -1))
+            return jnp.mean(action_log_prob(m, ls, b["actions"], agent_.config.action_clip_eps))
+        return jax.grad(term)(state.actor_params)
+
+    std_head = lambda g: g["params"][sorted(g["params"])[-1]]  # the log-std output layer
+    assert float(jnp.max(jnp.abs(std_head(data_term_grad(agent))["kernel"]))) == 0.0
+    assert float(jnp.max(jnp.abs(std_head(data_term_grad(paper))["kernel"]))) > 0.0
+    with pytest.raises(ValueError, match="bc_term must be one of likelihood, squashed_mean"):
+        dataclasses.replace(TINY, bc_term="mse").validate()
+
+
 def test_alpha_max_below_the_initial_alpha_is_refused():
     with pytest.raises(ValueError, match="init_alpha 1.0 is above alpha_max 0.5"):
         dataclasses.replace(TINY, alpha_max=0.5).validate()

@@ -7,7 +7,8 @@ K Q-heads -- MIMO-Q's one rank-one MIMO network, SAC-N's K separate networks
                   a' ~ pi(s')  (the entropy term per ``config.entropy_bonus``);
                   L_Q = sum_k mean_b (Q_k(s, a) - y)^2  (every head, the same target)
     actor:        L_pi = mean_b [alpha log pi(a~|s) - min_k Q_k(s, a~) - beta log pi(a|s)],
-                  a~ ~ pi(s)  (beta = 0: SAC's actor, SAC-N's)
+                  a~ ~ pi(s)  (beta = 0: SAC's actor, SAC-N's; ``bc_term="squashed_mean"``,
+                  not the paper's: -||a - tanh(mean(s))||^2 / 2 in place of log pi(a|s))
     temperature:  L_alpha = -log alpha * mean_b [log pi(a~|s) + H_target],
                   H_target = -target_entropy_scale * |A|
     target:       Qbar <- tau Q + (1 - tau) Qbar  (Polyak)
@@ -132,6 +133,13 @@ def actor_loss(alpha: jax.Array, log_prob_pi: jax.Array, q_min_pi: jax.Array,
                log_prob_data: jax.Array, beta: jax.Array) -> jax.Array:
     """``E[alpha log pi(a'|s) - min_k Q_k(s, a') - beta log pi(a|s)]``; inputs ``(B,)``."""
     return jnp.mean(alpha * log_prob_pi - q_min_pi - beta * log_prob_data)
+
+
+def squashed_mean_log_prob(mean: jax.Array, action: jax.Array) -> jax.Array:
+    """``log N(a; tanh(mean), I)`` up to its constant, ``-||a - tanh(mean)||^2 / 2``:
+    ``(..., a) -> (...)``. The ``bc_term="squashed_mean"`` likelihood: no std, no inverse
+    tanh, so an action at the bound weighs what any other does."""
+    return -0.5 * jnp.sum((action - jnp.tanh(mean)) ** 2, axis=-1)
 
 
 def temperature_loss(log_alpha: jax.Array, log_prob_pi: jax.Array,
@@ -282,14 +290,17 @@ class SACAgent:
                                       c.argmin_backward)
             gauss, jacobian = action_log_prob_parts(mean, log_std, batch["actions"],
                                                     c.action_clip_eps)
-            log_prob_data = gauss + jacobian
+            if c.bc_term == "squashed_mean":
+                bc = squashed_mean_log_prob(mean, batch["actions"])
+            else:
+                bc = gauss + jacobian
             beta = state.hparams.beta
             if c.beta_q_scaled:
                 beta = beta * jax.lax.stop_gradient(jnp.mean(jnp.abs(q_min)))
-            loss = actor_loss(alpha, log_prob_pi, q_min, log_prob_data, beta)
-            return loss, (log_prob_pi, gauss, jacobian, q_min, beta)
+            loss = actor_loss(alpha, log_prob_pi, q_min, bc, beta)
+            return loss, (log_prob_pi, gauss, jacobian, bc, q_min, beta)
 
-        (loss, (log_prob_pi, gauss, jacobian, q_min, beta)), grads = jax.value_and_grad(
+        (loss, (log_prob_pi, gauss, jacobian, bc, q_min, beta)), grads = jax.value_and_grad(
             loss_fn, has_aux=True)(state.actor_params)
         actor_params, actor_opt_state = adam_step(adam(c.actor_lr), state.actor_params, grads,
                                                   state.actor_opt_state)
@@ -302,7 +313,8 @@ class SACAgent:
         info = {"actor_loss": loss, "alpha_loss": alpha_loss, "entropy": -jnp.mean(log_prob_pi),
                 "log_likelihood_data": jnp.mean(gauss + jacobian),
                 "log_likelihood_gauss": jnp.mean(gauss),
-                "log_likelihood_jacobian": jnp.mean(jacobian), "q_pi_min": jnp.mean(q_min),
+                "log_likelihood_jacobian": jnp.mean(jacobian), "bc_term": jnp.mean(bc),
+                "q_pi_min": jnp.mean(q_min),
                 "beta_effective": beta}
         state = state.replace(actor_params=actor_params, actor_opt_state=actor_opt_state,
                               log_alpha=log_alpha, alpha_opt_state=alpha_opt_state)
