@@ -42,6 +42,21 @@ from tests.random_data import random_action_dataset  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
+# xdist (``--dist loadfile``) hands each worker whole files in collection order, so with the
+# files alphabetical the costliest one (test_training_loop, ~70 s of a ~590 s suite) came
+# last and one worker idled ~60 s at the end. Longest first (seconds from a fresh-clone run's
+# ``--durations=0``, 2026-12-22) lets the two finish together; every other file keeps its
+# place after these. A stale order costs balance, never a test.
+LONGEST_FIRST = ("test_reference_steps.py", "test_training_loop.py", "test_algorithms.py",
+                 "test_baselines.py", "test_rebrac.py", "test_seeds.py", "test_collect.py",
+                 "test_train.py", "test_agent.py", "test_benchmark.py", "test_run_folder.py",
+                 "test_mimoq_stability.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable
+
 # Tiny agent and evaluation, so an end-to-end run takes seconds on 2 CPU cores.
 TINY = ["--hidden=16,16", "--actor_hidden=16,16", "--K=2", "--batch_size=32",
         "--eval_episodes=1", "--max_episode_steps=20"]
