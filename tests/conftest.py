@@ -42,15 +42,17 @@ from tests.random_data import random_action_dataset  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
-# xdist (``--dist loadfile``) hands each worker whole files in collection order, so with the
-# files alphabetical the costliest one (test_training_loop, ~70 s of a ~590 s suite) came
-# last and one worker idled ~60 s at the end. Longest first (seconds from a fresh-clone run's
-# ``--durations=0``, 2026-12-22) lets the two finish together; every other file keeps its
-# place after these. A stale order costs balance, never a test.
+# xdist (``--dist loadfile``) hands each worker whole files from a queue, one more whenever
+# a worker starts its last; by default it orders that queue by the number of tests per
+# file, which sent the costliest files out late and left one worker idle ~35 s at the end.
+# pyproject's ``--no-loadscope-reorder`` keeps the collection order, and this puts the
+# costliest files first (seconds from a fresh clone's ``--durations=0``, 2026-12-22), so the
+# two workers finish together. A stale order costs balance, never a test.
 LONGEST_FIRST = ("test_reference_steps.py", "test_training_loop.py", "test_algorithms.py",
                  "test_baselines.py", "test_rebrac.py", "test_seeds.py", "test_collect.py",
                  "test_train.py", "test_agent.py", "test_benchmark.py", "test_run_folder.py",
-                 "test_mimoq_stability.py")
+                 "test_mimoq_stability.py", "test_regression.py", "test_networks.py",
+                 "test_presets.py", "test_campaign.py")
 
 
 def pytest_collection_modifyitems(items):
