@@ -393,6 +393,25 @@ VARIANTS["mimoq"]["paper_ln"] = {
           "hopper-mixed where qscaled's ran away, and the clip halved walker2d-mixed's "
           "policy std (BUILD_NOTES)"} if key == "*" else dict(entry)
     for key, entry in PRESETS["mimoq"].items()}
+# paper_ln with the data term's std left out: beta weighs -||a - tanh(mean(s))||^2 / 2
+# instead of log pi(a|s), at 0.8 x mean|Q| (TD3-BC's alpha = 2.5 for its squared error, with
+# the Gaussian's 1/2). Not in the paper. On walker2d-mixed the likelihood of a mixture with
+# uniform actions held the policy's std at ~0.9 and the policy at 9-13 for 60k steps, at K
+# = 10 and at K = 2 alike; this form's probe scored 23.8 / 80.7 / 103.6 at 10k / 20k / 35k
+# (BUILD_NOTES, "What fails on walker2d-mixed").
+_SQMEAN_BETA = 0.8
+VARIANTS["mimoq"]["ln_sqmean"] = {
+    "*": {**VARIANTS["mimoq"]["paper_ln"]["*"], "bc_term": "squashed_mean",
+          "beta_q_scaled": True,
+          "reason": VARIANTS["mimoq"]["paper_ln"]["*"]["reason"] + "; and beta weighs "
+          "-||a - tanh(mean)||^2 / 2 (the std left out) at beta x mean|Q|: on walker2d-mixed "
+          "the likelihood pinned the policy's std (BUILD_NOTES)"},
+    "random": dict(PRESETS["mimoq"]["random"]),
+    **{kind: {"beta": _SQMEAN_BETA, "reason": "0.8 x mean|Q|: TD3-BC's 2.5 / mean|Q| "
+              "against its squared error, with the Gaussian's 1/2; probed on the mixed "
+              "sets (medium-replay), the other kinds not"}
+       for kind in ("medium", "medium-replay", "medium-expert", "expert")},
+}
 PAPER_PRESET = "paper"
 # The preset a run gets without ``preset=``; every algorithm not named here: "paper".
 DEFAULT_PRESET: dict[str, str] = {"mimoq": "paper_ln"}

@@ -91,7 +91,7 @@ def test_dry_run_of_the_default_names_the_variant_and_demo_k_is_mimoq_only():
 
 # ------------------------------------------------------------------ the tables themselves
 def test_mimoq_paper_and_variant_presets():
-    assert preset_names("mimoq") == ("paper", "qscaled", "paper_ln")
+    assert preset_names("mimoq") == ("paper", "qscaled", "paper_ln", "ln_sqmean")
     assert default_preset("mimoq") == "paper_ln"
     assert preset_names("edac") == ("paper",) and default_preset("edac") == "paper"
     for kind in DATASET_KINDS:
@@ -107,6 +107,11 @@ def test_mimoq_paper_and_variant_presets():
         assert preset_for("mimoq", kind) == {**preset_for("mimoq", kind, preset="paper"),
                                              "critic_layer_norm": True, "alpha_max": 1.0,
                                              "action_clip_eps": 0.01}
+    # ln_sqmean: paper_ln with the data term's std left out, at 0.8 x mean|Q|; 0 on random.
+    for kind in DATASET_KINDS:
+        sq = preset_for("mimoq", kind, preset="ln_sqmean")
+        assert sq == {**preset_for("mimoq", kind), "bc_term": "squashed_mean",
+                      "beta_q_scaled": True, "beta": 0.0 if kind == "random" else 0.8}, kind
     with pytest.raises(ValueError, match="no preset 'qscaled'"):
         preset_for("cql", "medium", preset="qscaled")
     assert all("reason" in e for v in VARIANTS.values() for t in v.values() for e in t.values())
