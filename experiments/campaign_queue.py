@@ -122,6 +122,8 @@ ROWS: tuple[Row, ...] = (
     Row("mimoq", (), ALL_SETS, 0, 100_000, "mimoq"),  # as the README recommends it
     Row("mimoq_k1", ("--K=1",), (*MIXED, "walker2d-trpo"), 0, 100_000, "mimoq"),
     Row("mimoq_paper", ("--preset=paper",), MIXED_AND_CHEETAH, 0, 100_000, "mimoq"),
+    # The default until 2026-12-22, kept at one seed per mixed set beside the new default.
+    Row("mimoq_paper_ln", ("--preset=paper_ln",), MIXED, 1, 100_000, "mimoq"),
     Row("pbrl", ("--algo=pbrl",), MIXED, 0, 20_000, "costly"),
 )
 ROW_BY_NAME = {r.name: r for r in ROWS}

@@ -379,12 +379,11 @@ VARIANTS: dict[str, dict[str, dict[str, dict]]] = {
            for kind in ("medium", "medium-replay", "medium-expert", "expert")},
     }},
 }
-# The recommended MIMO-Q: the paper's form (fixed beta, entropy bonus in the target) with two
-# additions that are not in the paper, a LayerNorm in the critic and the temperature
-# bounded at its initial 1. Chosen by the 20k-step probes on the mixed sets (BUILD_NOTES,
-# "MIMO-Q on the mixed sets"); the campaign judges it at 100k steps.
-# Three settings, none of them in the paper: LayerNorm in the critic, alpha <= 1, and
-# dataset actions clipped at 1 - 1e-2 before the inverse tanh of the likelihood term.
+# The paper's form (fixed beta, entropy bonus in the target) with three settings, none of
+# them in the paper: LayerNorm in the critic, alpha <= 1, and dataset actions clipped at
+# 1 - 1e-2 before the inverse tanh of the likelihood term. Chosen by the 20k-step probes on
+# the mixed sets (BUILD_NOTES, "MIMO-Q on the mixed sets"); the default until walker2d-mixed
+# showed its likelihood term pinning the policy (ln_sqmean below is the default now).
 _LN = {"critic_layer_norm": True, "alpha_max": 1.0, "action_clip_eps": 1e-2}
 VARIANTS["mimoq"]["paper_ln"] = {
     key: {**entry, **_LN, "reason": entry["reason"] + "; plus (not in the paper) a "
@@ -393,7 +392,7 @@ VARIANTS["mimoq"]["paper_ln"] = {
           "hopper-mixed where qscaled's ran away, and the clip halved walker2d-mixed's "
           "policy std (BUILD_NOTES)"} if key == "*" else dict(entry)
     for key, entry in PRESETS["mimoq"].items()}
-# paper_ln with the data term's std left out: beta weighs -||a - tanh(mean(s))||^2 / 2
+# The recommended MIMO-Q (the default): paper_ln with the data term's std left out: beta weighs -||a - tanh(mean(s))||^2 / 2
 # instead of log pi(a|s), at 0.8 x mean|Q| (TD3-BC's alpha = 2.5 for its squared error, with
 # the Gaussian's 1/2). Not in the paper. On walker2d-mixed the likelihood of a mixture with
 # uniform actions held the policy's std at ~0.9 and the policy at 9-13 for 60k steps, at K
@@ -414,7 +413,7 @@ VARIANTS["mimoq"]["ln_sqmean"] = {
 }
 PAPER_PRESET = "paper"
 # The preset a run gets without ``preset=``; every algorithm not named here: "paper".
-DEFAULT_PRESET: dict[str, str] = {"mimoq": "paper_ln"}
+DEFAULT_PRESET: dict[str, str] = {"mimoq": "ln_sqmean"}
 
 
 def preset_names(algo: str) -> tuple[str, ...]:

@@ -92,9 +92,13 @@ def write_fake_run(folder: Path, data: Path, scores: dict[int, float], algo: str
 
 def test_queue_rows_sets_and_the_exact_command() -> None:
     runs = cq.queue(list(cq.ROWS))
-    mixed_runs = sum(3 * len([s for s in r.sets if s in cq.MIXED]) for r in cq.ROWS)
-    single_runs = sum(2 * len([s for s in r.sets if s not in cq.MIXED]) for r in cq.ROWS)
-    assert len(runs) == mixed_runs + single_runs == 11 * 2 * 3 + 2 * (4 * 4 + 4) == 106
+    mixed_runs = sum(r.seeds_on(s) for r in cq.ROWS for s in r.sets if s in cq.MIXED)
+    single_runs = sum(r.seeds_on(s) for r in cq.ROWS for s in r.sets if s not in cq.MIXED)
+    # 11 rows x 2 mixed sets x 3 seeds, the earlier default's one seed on each mixed set,
+    # and 2 seeds of 4 rows x 4 sets + 4 more single-policy sets.
+    assert len(runs) == mixed_runs + single_runs == 11 * 2 * 3 + 2 + 2 * (4 * 4 + 4) == 108
+    assert [r.key for r in runs if r.row.name == "mimoq_paper_ln"] == [
+        f"mimoq_paper_ln/{s}/seed0" for s in cq.MIXED]
     # Every baseline on the mixed sets first, then the MIMO-Q rows there, then the
     # single-policy sets, PBRL last.
     phases = [cq.queue_phase(r.row, r.set_name) for r in runs]

@@ -190,10 +190,13 @@ def test_the_loop_records_the_bounds_and_warns_once_when_q_leaves_them(hopper_fi
     assert any(s.q_out_of_bounds == 1 for s in reporter.statuses)
 
 
-def test_recommended_preset_is_the_paper_form_plus_layer_norm_alpha_bound_and_clip():
+def test_recommended_preset_is_the_paper_form_plus_layer_norm_alpha_bound_and_the_mean():
     cfg = preset_for("mimoq", "medium-replay")
     assert cfg["critic_layer_norm"] and cfg["alpha_max"] == 1.0
-    assert cfg["action_clip_eps"] == 0.01
-    assert not cfg["beta_q_scaled"] and cfg["entropy_bonus"] and cfg["beta"] == 1.0
+    assert cfg["action_clip_eps"] == 0.01 and cfg["entropy_bonus"]
+    assert cfg["bc_term"] == "squashed_mean" and cfg["beta_q_scaled"] and cfg["beta"] == 0.8
+    earlier = preset_for("mimoq", "medium-replay", preset="paper_ln")
+    assert not earlier["beta_q_scaled"] and earlier["beta"] == 1.0
+    assert earlier.get("bc_term", "likelihood") == "likelihood"
     paper = preset_for("mimoq", "medium-replay", preset="paper")
     assert not paper.get("critic_layer_norm") and not paper.get("alpha_max")

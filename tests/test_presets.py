@@ -75,11 +75,12 @@ def test_dry_run_of_the_default_names_the_variant_and_demo_k_is_mimoq_only():
                          "--dry_run"]])
     default, demo, demo_cql, demo_edac, refused = results
     run = json.loads(default["stdout"])
-    assert run["preset"] == "paper_ln" and not run["config"]["beta_q_scaled"]
+    assert run["preset"] == "ln_sqmean" and run["config"]["beta_q_scaled"]
+    assert run["config"]["bc_term"] == "squashed_mean" and run["config"]["beta"] == 0.8
     assert run["config"]["entropy_bonus"] and run["config"]["critic_layer_norm"]
     assert run["config"]["alpha_max"] == 1.0 and run["config"]["action_clip_eps"] == 0.01
-    assert ("LayerNorm critic, alpha <= 1, likelihood actions clipped at 1 - 0.01 (not in the "
-            "paper)") in run["method"]
+    assert ("LayerNorm critic, alpha <= 1, likelihood actions clipped at 1 - 0.01, beta weighs "
+            "-||a - tanh(mean)||^2 / 2, the std left out (not in the paper)") in run["method"]
     assert json.loads(demo["stdout"])["config"]["num_members"] == 5
     assert json.loads(demo_cql["stdout"])["config"]["num_members"] == 2  # CQL's own 2 critics
     # the demo data is hopper-medium-replay: EDAC's hopper N = 50
@@ -92,7 +93,7 @@ def test_dry_run_of_the_default_names_the_variant_and_demo_k_is_mimoq_only():
 # ------------------------------------------------------------------ the tables themselves
 def test_mimoq_paper_and_variant_presets():
     assert preset_names("mimoq") == ("paper", "qscaled", "paper_ln", "ln_sqmean")
-    assert default_preset("mimoq") == "paper_ln"
+    assert default_preset("mimoq") == "ln_sqmean"
     assert preset_names("edac") == ("paper",) and default_preset("edac") == "paper"
     for kind in DATASET_KINDS:
         paper = dataclasses.replace(Config(), **preset_for("mimoq", kind, preset="paper"))
@@ -102,15 +103,16 @@ def test_mimoq_paper_and_variant_presets():
     assert preset_for("mimoq", "medium", preset="paper")["beta"] == 1.0
     variant = preset_for("mimoq", "medium", preset="qscaled")
     assert variant["beta_q_scaled"] and not variant["entropy_bonus"]
-    # The default: the paper's settings on every kind, plus LayerNorm and alpha <= 1.
+    # paper_ln: the paper's settings on every kind, plus LayerNorm, alpha <= 1 and the clip.
     for kind in DATASET_KINDS:
-        assert preset_for("mimoq", kind) == {**preset_for("mimoq", kind, preset="paper"),
-                                             "critic_layer_norm": True, "alpha_max": 1.0,
-                                             "action_clip_eps": 0.01}
-    # ln_sqmean: paper_ln with the data term's std left out, at 0.8 x mean|Q|; 0 on random.
+        assert preset_for("mimoq", kind, preset="paper_ln") == {
+            **preset_for("mimoq", kind, preset="paper"), "critic_layer_norm": True,
+            "alpha_max": 1.0, "action_clip_eps": 0.01}
+    # ln_sqmean, the default: paper_ln with the data term's std left out, at 0.8 x mean|Q|;
+    # 0 on random.
     for kind in DATASET_KINDS:
-        sq = preset_for("mimoq", kind, preset="ln_sqmean")
-        assert sq == {**preset_for("mimoq", kind), "bc_term": "squashed_mean",
+        sq = preset_for("mimoq", kind)
+        assert sq == {**preset_for("mimoq", kind, preset="paper_ln"), "bc_term": "squashed_mean",
                       "beta_q_scaled": True, "beta": 0.0 if kind == "random" else 0.8}, kind
     with pytest.raises(ValueError, match="no preset 'qscaled'"):
         preset_for("cql", "medium", preset="qscaled")
