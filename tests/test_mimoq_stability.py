@@ -105,10 +105,9 @@ def test_actor_step_reports_the_two_parts_and_the_bound_holds_alpha():
 
 def test_squashed_mean_term_is_the_mse_to_tanh_mean_and_leaves_the_std_to_the_rest():
     """``bc_term="squashed_mean"``: the actor loss is ``alpha log pi(a~|s) - min_k Q +
-    beta ||a - tanh(mean)||^2 / 2``, re-derived here from the same draw; with the Q and
-    entropy terms switched off (beta huge against them is not enough: alpha = 0 and the
-    critic's gradient zeroed) the data term gives the log-std no gradient at all, where
-    the paper's likelihood does."""
+    beta ||a - tanh(mean)||^2 / 2``, re-derived here from the same draw and the likelihood
+    form's loss; the data term alone gives the log-std head no gradient at all, where the
+    paper's likelihood does."""
     b = batch()
     b["actions"] = b["actions"].at[0].set(1.0)  # an action at the bound: weighs <= 2 / coord
     cfg = dataclasses.replace(TINY, bc_term="squashed_mean", beta=3.0, init_alpha=0.5)

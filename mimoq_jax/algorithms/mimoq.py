@@ -275,7 +275,9 @@ class SACAgent:
     def actor_step(self, state: TrainState, batch: dict, key: jax.Array
                    ) -> tuple[TrainState, Metrics]:
         """MIMO-Q's actor step, ``L_pi`` with ``a~ ~ pi(s)`` (beta = 0: SAC's), ``beta``
-        times the batch's mean ``|min_k Q|`` with ``beta_q_scaled``; then SAC's temperature
+        times the batch's mean ``|min_k Q|`` with ``beta_q_scaled``, weighing
+        ``squashed_mean_log_prob`` instead of ``log pi(a|s)`` with ``bc_term=
+        "squashed_mean"`` (recorded as ``bc_term``); then SAC's temperature
         step ``L_alpha`` on the same samples, ``alpha`` clipped at ``alpha_max`` (> 0).
         The likelihood term is reported in its two parts (``networks.action_log_prob_parts``):
         only the Gaussian part has a gradient."""
