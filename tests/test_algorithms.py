@@ -125,9 +125,13 @@ def test_every_preset_validates_and_names_its_source():
     assert preset_for("pbrl", "expert")["pbrl_ood_start"] == 2.0
     assert preset_for("mimoq", "expert", preset="qscaled") == {
         "num_members": 10, "beta": 1.0, "beta_q_scaled": True, "entropy_bonus": False}
-    assert preset_for("mimoq", "expert") == {
+    assert preset_for("mimoq", "expert", preset="paper_ln") == {
         "num_members": 10, "beta": 100.0, "beta_q_scaled": False, "entropy_bonus": True,
         "critic_layer_norm": True, "alpha_max": 1.0, "action_clip_eps": 0.01}
+    assert preset_for("mimoq", "expert") == {
+        "num_members": 10, "beta": 0.8, "beta_q_scaled": True, "entropy_bonus": True,
+        "critic_layer_norm": True, "alpha_max": 1.0, "action_clip_eps": 0.01,
+        "bc_term": "squashed_mean"}
     assert all("reason" in entry for table in PRESETS.values() for entry in table.values())
     with pytest.raises(ValueError):
         preset_for("edac", "no-such-dataset")
