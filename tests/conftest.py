@@ -42,23 +42,6 @@ from tests.random_data import random_action_dataset  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
-# xdist (``--dist loadfile``) hands each worker whole files from a queue, one more whenever
-# a worker starts its last; by default it orders that queue by the number of tests per
-# file, which sent the costliest files out late and left one worker idle ~35 s at the end.
-# pyproject's ``--no-loadscope-reorder`` keeps the collection order, and this puts the
-# costliest files first (seconds from a fresh clone's ``--durations=0``, 2026-12-22), so the
-# two workers finish together. A stale order costs balance, never a test.
-LONGEST_FIRST = ("test_reference_steps.py", "test_training_loop.py", "test_algorithms.py",
-                 "test_baselines.py", "test_rebrac.py", "test_seeds.py", "test_collect.py",
-                 "test_train.py", "test_agent.py", "test_benchmark.py", "test_run_folder.py",
-                 "test_mimoq_stability.py", "test_regression.py", "test_networks.py",
-                 "test_presets.py", "test_campaign.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable
-
 # Tiny agent and evaluation, so an end-to-end run takes seconds on 2 CPU cores.
 TINY = ["--hidden=16,16", "--actor_hidden=16,16", "--K=2", "--batch_size=32",
         "--eval_episodes=1", "--max_episode_steps=20"]
