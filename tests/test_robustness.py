@@ -6,6 +6,7 @@ corrupt-checkpoint behaviour is tested in process, in test_training_loop.)"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 
 from mimoq_jax.checkpoint import CheckpointManager, load_checkpoint
-from mimoq_jax.config import Config
+from mimoq_jax.config import Config, preset_for
 from mimoq_jax.algorithms import make_agent
 from mimoq_jax.data import open_dataset
 from mimoq_jax.run import RunFolder
@@ -57,9 +58,11 @@ def _leaves(out: Path, step: int) -> list[np.ndarray]:
 
 @pytest.mark.slow
 def test_sigkill_then_the_same_command_resumes_as_if_never_killed(hopper_file, tmp_path):
-    # The uninterrupted run, in process, with the settings the flags give.
-    cfg = Config(num_members=2, hidden_dims=(16, 16), actor_hidden_dims=(16, 16),
-                 batch_size=32, beta=0.0)
+    # The uninterrupted run, in process, with the settings the flags give: the default
+    # preset for hopper-random under the flags the command names.
+    cfg = dataclasses.replace(Config(), **{
+        **preset_for("mimoq", "random", "hopper"), "num_members": 2,
+        "hidden_dims": (16, 16), "actor_hidden_dims": (16, 16), "batch_size": 32})
     opts = LoopOptions(seeds=2, steps=STEPS, eval_every=300, eval_episodes=1,
                        max_episode_steps=20, checkpoint_every=STEPS)
     reference = tmp_path / "reference"
