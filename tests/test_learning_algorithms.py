@@ -4,7 +4,7 @@
 
 On Hopper-v5 data of uniformly random actions made here (``MIMOQ_ALGO_DATA`` transitions,
 default 100k), each algorithm -- its published settings for hopper-random, shrunk to fit a
-2-core CPU: 2 x 64 nets (PBRL and CQL 2 x 32), EDAC with N = 10 instead of 50, one seed,
+2-core CPU: 2 x 64 nets (PBRL and CQL 2 x 32), EDAC with N = 10 instead of 50 and eta = 1, one seed,
 ``MIMOQ_ALGO_STEPS`` gradient steps (default 10k; ``ALGO_STEPS`` below for the exceptions)
 -- must end at least 2 normalised points above the normalised return of the data's own
 episodes (deterministic policy, 5 episodes). The bar is low because random data is the
@@ -67,6 +67,10 @@ ALGO_STEPS: dict[str, int] = {
     # update, 233 s). Its settings match the authors' code; 100k is 10 % of their 1M, and
     # its actor-lr cosine spans the check's steps either way.
     "iql": 100_000,
+    # EDAC runs at eta = 1 here (``shrunk_config``): its diversity term keeps Q low (9 against
+    # SAC-N's 193 at 10k), and the actor follows slower: 10k scored 2.13, a miss; 30k 5.44
+    # (6.8 ms per update, 203 s on one core).
+    "edac": 30_000,
 }
 # Checks on nets other than the default 2 x 64, and why: the bar is a score, so a check
 # may shrink its nets as far as the method still clears it.
@@ -98,7 +102,11 @@ def shrunk_config(algo: str, kind: str) -> Config:
                                                     "hidden_dims": hidden,
                                                     "actor_hidden_dims": hidden})
     if algo == "edac":
-        cfg = dataclasses.replace(cfg, num_members=10)  # 50 in the paper: too slow here
+        # N = 50 in the paper: too slow here. Its hopper-random eta is 0, which makes EDAC
+        # SAC-N: the check then repeated SAC-N's run bit for bit (both 4.17, one critic
+        # loss), so it runs at eta = 1, An et al.'s setting for most other sets, and
+        # exercises the diversity term.
+        cfg = dataclasses.replace(cfg, num_members=10, eta=cfg.eta or 1.0)
     if algo in LR_DECAY_ALGOS:
         cfg = dataclasses.replace(cfg, lr_decay_steps=steps_for(algo))  # the program's rule
     return cfg
