@@ -4,8 +4,9 @@
 
 On Hopper-v5 data of uniformly random actions made here (``MIMOQ_ALGO_DATA`` transitions,
 default 100k), each algorithm -- its published settings for hopper-random, shrunk to fit a
-2-core CPU: 2 x 64 nets (PBRL and CQL 2 x 32), EDAC with N = 10 instead of 50 and eta = 1, one seed,
-``MIMOQ_ALGO_STEPS`` gradient steps (default 10k; ``ALGO_STEPS`` below for the exceptions)
+2-core CPU: 2 x 64 nets (PBRL and CQL 2 x 32), EDAC with N = 10 instead of 50 and eta = 1,
+one seed, ``MIMOQ_ALGO_STEPS`` gradient steps (default 10k; ``ALGO_STEPS`` below for the
+exceptions)
 -- must end at least 2 normalised points above the normalised return of the data's own
 episodes (deterministic policy, 5 episodes). The bar is low because random data is the
 hardest D4RL kind for every method (CQL 10.8, EDAC 25.3, PBRL 31.6, TD3+BC 8.5, IQL ~7.9
