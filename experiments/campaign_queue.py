@@ -127,8 +127,17 @@ ROWS: tuple[Row, ...] = (
     Row("pbrl", ("--algo=pbrl",), MIXED, 0, 20_000, "costly"),
 )
 ROW_BY_NAME = {r.name: r for r in ROWS}
+
+# What the recommended setting must show (the stability goals), as the table checks them:
+# on every set, its score (the last-50k mean over its seeds) against each bar row's on the
+# same set, ">" above or ">=" at least; "data" is the data's own level (a mixed set's best
+# part). Judged once both rows have every seed the queue gives them.
+VERDICT_ROW = "mimoq"
+VERDICT_BARS: tuple[tuple[str, str], ...] = (
+    ("bc", ">"), ("td3_bc", ">="), ("mimoq_k1", ">"), ("data", ">="))
 assert all(s in SETS for r in ROWS for s in r.sets), "a row names an unknown set"
 assert all(r.stage in STAGES for r in ROWS), "a row names an unknown stage"
+assert all(bar == "data" or bar in ROW_BY_NAME for bar, _ in VERDICT_BARS)
 
 # The paper's Table-2 protocol on D4RL files a user has (found by --env in
 # $D4RL_DATASET_DIR or ~/.d4rl/datasets): MIMO-Q in the paper's form on the 15 MuJoCo

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.campaign_queue import ROW_BY_NAME, VERDICT_BARS, VERDICT_ROW
 from mimoq_jax.data.envs import DATASETS, ENVS, split_env_name
 from mimoq_jax.data.levels import DataLevel, data_own_score, run_data_level
 from mimoq_jax.records import Run, config_value, run_config
@@ -439,6 +440,66 @@ def campaign_overview(sets: OrderedDict[str, list[Run]], facts: dict[str, _SetFa
     return "\n".join(lines)
 
 
+def _seeds_needed(row: str, set_name: str, run: Run) -> int:
+    """The seeds the queue gives ``row`` on ``set_name`` (a row outside the queue: the
+    seeds it has)."""
+    known = ROW_BY_NAME.get(row)
+    return known.seeds_on(set_name) if known else int(run.seeds.size)
+
+
+def _row_score(run: Run, row: str, set_name: str) -> tuple[float, int, int]:
+    """(mean of the per-seed last-50k means, seeds with a score, seeds needed)."""
+    mean, _, n = finite_mean_std(window_scores(run))
+    return mean, n, _seeds_needed(row, set_name, run)
+
+
+def verdict_cell(mine: tuple[float, int, int], bar: tuple[float, int, int] | None,
+                 relation: str) -> str:
+    """``mine`` against ``bar`` (each ``_row_score``'s triple; the data's level has no
+    seeds, ``(score, 0, 0)``): the two scores, the difference, and ``met``, ``not met``, or
+    ``pending`` while either has fewer seeds than it needs (the bar's count named when it is
+    the one short); ``—`` when the bar row has no runs."""
+    if bar is None:
+        return "—"
+    (a, n, need), (b, bn, bneed) = mine, bar
+    holds = a > b if relation == ">" else a >= b
+    if bn < bneed:
+        state = f"pending (bar: {bn} of {bneed} seeds)"
+    elif n < need:
+        state = "pending"
+    else:
+        state = "met" if holds else "not met"
+    return f"{a:.1f} vs {b:.1f} ({a - b:+.1f}): {state}"
+
+
+def campaign_verdict(sets: OrderedDict[str, list[Run]], facts: dict[str, _SetFacts]) -> str:
+    """The recommended row (``VERDICT_ROW``) against each of ``VERDICT_BARS`` per set,
+    with its critic health over every seed; empty when the row has no runs."""
+    lines = []
+    for name, runs in sets.items():
+        by_row = {r.row: r for r in runs}
+        run = by_row.get(VERDICT_ROW)
+        if run is None:
+            continue
+        mine = _row_score(run, VERDICT_ROW, name)
+        cells = []
+        for bar, relation in VERDICT_BARS:
+            if bar == "data":
+                ref = facts[name].level.reference if facts[name].level else None
+                score = None if ref is None else (ref[1], 0, 0)
+            else:
+                score = (_row_score(by_row[bar], bar, name) if bar in by_row else None)
+            cells.append(verdict_cell(mine, score, relation))
+        lines.append(f"| {name} | {mine[1]} of {mine[2]} | "
+                     f"{health_text(run, run_config(run.folder))} | " + " | ".join(cells) + " |")
+    if not lines:
+        return ""
+    head = " | ".join(f"{relation} {'data (best part)' if bar == 'data' else bar}"
+                      for bar, relation in VERDICT_BARS)
+    return "\n".join([f"| set | seeds | critic health | {head} |",
+                      "| --- | ---: | --- |" + " --- |" * len(VERDICT_BARS), *lines])
+
+
 def campaign_markdown(runs: list[Run]) -> list[str]:
     """The campaign's section of ``results.md``: an overview, then one section per set."""
     sets = campaign_sets(runs)
@@ -451,6 +512,14 @@ def campaign_markdown(runs: list[Run]) -> list[str]:
            "<= 1.5, critic loss not rising, |Δ ln α| < 1 over the last 50k). *data*: the "
            "behaviour policy's own level on that file (a mixed set's best part).", "",
            campaign_overview(sets, facts), ""]
+    verdict = campaign_verdict(sets, facts)
+    if verdict:
+        out += [f"### The recommended setting (`{VERDICT_ROW}`) against its bars", "",
+                "Per set, its score against each bar's (the last-50k means above, over "
+                "seeds): `>` above, `>=` at least. A comparison is judged once both rows "
+                "have every seed the queue gives them (three on a mixed set, two "
+                "elsewhere; `seeds`: this row's), *pending* until then; the critic's "
+                "health must hold for every seed.", "", verdict, ""]
     for name, mine in sets.items():
         f = facts[name]
         out += [f"### {name}: `{f.file}`, `--env={f.env}`, evaluated in {f.gym_id}", "",

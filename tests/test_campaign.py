@@ -57,9 +57,11 @@ def layout(tmp_path: Path, data_dir: Path) -> cq.Layout:
 
 def write_fake_run(folder: Path, data: Path, scores: dict[int, float], algo: str = "mimoq",
                    env: str = "hopper-medium-replay", budget: int | None = None,
-                   members: int = 10, actor: tuple[int, ...] = (256, 256)) -> None:
+                   members: int = 10, actor: tuple[int, ...] = (256, 256),
+                   q: float | None = None) -> None:
     """A finished one-seed run folder as train leaves it, made with the records module's
-    writers: ``scores`` step -> normalised score at that evaluation."""
+    writers: ``scores`` step -> normalised score at that evaluation; ``q`` the critic's
+    mean Q at every training record (none recorded when None)."""
     folder.mkdir(parents=True)
     steps = sorted(scores)
     grid, none = [{}], records.Divergence.none(1)
@@ -79,7 +81,9 @@ def write_fake_run(folder: Path, data: Path, scores: dict[int, float], algo: str
     with open(folder / records.TRAIN_FILE, "w") as f:
         for step in steps:
             for rec in records.train_records(step, 1.0, 50.0, grid, 1, none.diverged,
-                                             {"critic_loss": np.array([1.0])}, {}):
+                                             {"critic_loss": np.array([1.0]),
+                                              **({} if q is None else
+                                                 {"q_mean": np.array([q])})}, {}):
                 f.write(json.dumps(rec) + "\n")
     records.write_json(folder / records.SUMMARY_FILE, records.final_scores_summary(
         grid, 1, np.array([scores[steps[-1]]]), none, steps[-1]))
@@ -353,6 +357,38 @@ def test_campaign_table_shows_data_parts_final_best_and_budgets(tmp_path, data_d
     level = levels.data_level(tmp_path / "elsewhere" / "hopper-mixed.hdf5", REF, "feed")
     levels.save_data_level(root, level)
     assert "**23.0** over 5 episodes" in results.results_markdown(runs, False)
+
+
+def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data_dir) -> None:
+    root, data = tmp_path / "results", data_dir / "hopper-mixed.hdf5"
+    steps = (10, 20, 30)
+    # per row: (seeds' constant scores, the critic's Q); td3_bc is one seed short.
+    rows = {cq.VERDICT_ROW: ([60.0, 70.0, 80.0], 5.0), "bc": ([10.0, 20.0, 30.0], None),
+            "td3_bc": ([40.0, 50.0], 5.0), "mimoq_k1": ([75.0, 75.0, 75.0], 5.0)}
+    for row, (scores, q) in rows.items():
+        for i, score in enumerate(scores):
+            write_fake_run(root / row / "hopper-mixed" / f"seed{i}", data,
+                           dict.fromkeys(steps, score), q=q)
+    runs = results.merge_seed_folders(records.load_runs([str(root)]))
+    md = results.results_markdown(runs, env_table=False)
+    assert ("| set | seeds | critic health | > bc | >= td3_bc | > mimoq_k1 | "
+            ">= data (best part) |") in md
+    assert ("| hopper-mixed | 3 of 3 | ok | 70.0 vs 20.0 (+50.0): met | 70.0 vs 45.0 (+25.0): "
+            "pending (bar: 2 of 3 seeds) | 70.0 vs 75.0 (-5.0): not met | 70.0 vs 50.0 (+20.0): "
+            "met |") in md
+    # a seed of the recommended row missing: every comparison waits; a bad critic is named.
+    shutil.rmtree(root / cq.VERDICT_ROW / "hopper-mixed" / "seed2")
+    shutil.rmtree(root / cq.VERDICT_ROW / "hopper-mixed" / "seed1")
+    write_fake_run(root / cq.VERDICT_ROW / "hopper-mixed" / "seed1", data,
+                   dict.fromkeys(steps, 70.0), q=-3.0)
+    md = results.results_markdown(
+        results.merge_seed_folders(records.load_runs([str(root)])), env_table=False)
+    assert ("| hopper-mixed | 2 of 3 | s1: Q -3 <= 0 | 65.0 vs 20.0 (+45.0): pending |") in md
+    assert "(+15.0): pending |" in md  # against the data's best part (50.0)
+    shutil.rmtree(root / cq.VERDICT_ROW)
+    md = results.results_markdown(
+        results.merge_seed_folders(records.load_runs([str(root)])), env_table=False)
+    assert "against its bars" not in md
 
 
 def test_campaign_curves_and_corrupt_line_warning(tmp_path, data_dir) -> None:
