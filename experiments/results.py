@@ -390,16 +390,31 @@ def health_text(run: Run, config: dict) -> str:
     return "ok" if not bad else "; ".join(bad)
 
 
+def wall_hours(run: Run) -> float:
+    """Hours the run's processes took over its kept training records, every seed's summed:
+    ``wall_time`` counts from its process's start, so a resume (where it falls back) starts
+    a new stretch; time after a run's last checkpoint that a kill threw away is not counted."""
+    total, last = 0.0, {}
+    for rec in run.train:
+        seed, wall = rec.get("seed_index", 0), rec.get("wall_time")
+        if not isinstance(wall, (int, float)):
+            continue
+        if seed in last and wall < last[seed]:
+            total += last[seed]
+        last[seed] = wall
+    return (total + sum(last.values())) / 3600
+
+
 def campaign_set_table(runs: list[Run]) -> str:
     """One set's rows: the score (the last-50k mean, mean ± std over seeds), the final
     evaluation and the best one (mean over seeds) with its step, critic health, the steps
-    reached (``reduced`` below the set's largest budget), nets, K."""
+    reached (``reduced`` below the set's largest budget), nets, K, wall hours."""
     configs = {id(r): run_config(r.folder) for r in runs}
     budgets = {id(r): configs[id(r)].get("steps") for r in runs}
     most = max(int(budgets[id(r)] or r.last_step) for r in runs)
     lines = ["| row | algo | score: last-50k mean | final | seeds | best eval (mean) | "
-             "best at step | critic health | steps | nets | K |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- | ---: | --- | ---: |"]
+             "best at step | critic health | steps | nets | K | wall (h) |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- | ---: | --- | ---: | ---: |"]
     for r in sorted(runs, key=lambda r: r.row or ""):
         cfg = config_value(configs[id(r)], "identity", "config") or {}
         best = best_evaluation(r)
@@ -409,7 +424,7 @@ def campaign_set_table(runs: list[Run]) -> str:
             f"{n}/{r.seeds.size} | {_fmt1(best[0]) if best else '—'} | "
             f"{f'{best[1]:,}' if best else '—'} | {health_text(r, configs[id(r)])} | "
             f"{_budget(r, budgets[id(r)], most)} | {_nets(cfg)} | "
-            f"{cfg.get('num_members', '?')} |")
+            f"{cfg.get('num_members', '?')} | {wall_hours(r):.1f} |")
     return "\n".join(lines)
 
 
@@ -511,7 +526,11 @@ def campaign_markdown(runs: list[Run]) -> list[str]:
            "with the critic's health (DESIGN §6: 0 < Q <= r_max/(1-γ), |Q(end)/Q(end-50k)| "
            "<= 1.5, critic loss not rising, |Δ ln α| < 1 over the last 50k). *data*: the "
            "behaviour policy's own level on that file (a mixed set's best part).", "",
-           campaign_overview(sets, facts), ""]
+           campaign_overview(sets, facts), "",
+           f"{sum(r.seeds.size for rs in sets.values() for r in rs)} seed-runs, "
+           f"{sum(wall_hours(r) for rs in sets.values() for r in rs):.1f} h of process wall "
+           "time in all (each set's `wall (h)`: its seeds' processes, summed, evaluations "
+           "and compiles included; one process per core).", ""]
     verdict = campaign_verdict(sets, facts)
     if verdict:
         out += [f"### The recommended setting (`{VERDICT_ROW}`) against its bars", "",

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import json
 import os
@@ -344,9 +345,9 @@ def test_campaign_table_shows_data_parts_final_best_and_budgets(tmp_path, data_d
     # steps (all three here: 26.7, 34.7, 40.7); final: mean ± std (ddof 0) of 30, 34, 32;
     # best: the step-20 mean of 40, 50, 60. The fake runs record no Q.
     assert ("| alpha | mimoq | **34.0 ± 5.7** | 32.0 ± 1.6 | 3/3 | 50.0 | 20 | "
-            "— (no critic) | 30 | 2×256 | 10 |") in md
+            "— (no critic) | 30 | 2×256 | 10 | 0.0 |") in md
     assert ("| beta | cql | **9.5 ± 0.5** | 13.0 ± 2.0 | 2/2 | 13.0 | 20 | — (no critic) | "
-            "20 (reduced) | critic 2×256, actor 3×256 | 2 |") in md
+            "20 (reduced) | critic 2×256, actor 3×256 | 2 | 0.0 |") in md
     assert "| *data (best part)* | *50.0* |" in md and "| alpha | 34.0 ± 5.7 (n=3) |" in md
     assert "## Table 2" not in md and "nan" not in md.lower()
     # Where the data file is not: the stored level, else "not available".
@@ -389,6 +390,20 @@ def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data
     md = results.results_markdown(
         results.merge_seed_folders(records.load_runs([str(root)])), env_table=False)
     assert "against its bars" not in md
+
+
+def test_wall_hours_add_up_each_seeds_stretches_across_resumes(tmp_path, data_dir) -> None:
+    root = tmp_path / "results"
+    fake_results(root, data_dir / "hopper-mixed.hdf5")
+    run = results.merge_seed_folders(records.load_runs([str(root)]))[0]
+    # seed 0: 1,800 s, then a resume that ran 900 s more; seed 1: 3,600 s in one stretch.
+    train = [{"step": st, "wall_time": w, "seed_index": seed} for seed, st, w in (
+        (0, 10, 600.0), (1, 10, 1200.0), (0, 20, 1800.0), (0, 30, 300.0), (1, 30, 3600.0),
+        (0, 40, 900.0), (1, 40, None))]
+    assert results.wall_hours(dataclasses.replace(run, train=train)) == pytest.approx(
+        (1800 + 900 + 3600) / 3600)
+    md = results.results_markdown([dataclasses.replace(run, train=train)], env_table=False)
+    assert "| 30 | 2×256 | 10 | 1.8 |" in md and "3 seed-runs, 1.8 h of process wall" in md
 
 
 def test_campaign_curves_and_corrupt_line_warning(tmp_path, data_dir) -> None:
