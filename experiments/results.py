@@ -473,10 +473,12 @@ def verdict_cell(mine: tuple[float, int, int], bar: tuple[float, int, int] | Non
     """``mine`` against ``bar`` (each ``_row_score``'s triple; the data's level has no
     seeds, ``(score, 0, 0)``): the two scores, the difference, and ``met``, ``not met``, or
     ``pending`` while either has fewer seeds than it needs (the bar's count named when it is
-    the one short); ``—`` when the bar row has no runs."""
+    the one short); ``—`` when the bar row has no runs, ``no score`` when a side has none."""
     if bar is None:
         return "—"
     (a, n, need), (b, bn, bneed) = mine, bar
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return "no score (every seed of one side diverged)"
     holds = a > b if relation == ">" else a >= b
     if bn < bneed:
         state = f"pending (bar: {bn} of {bneed} seeds)"
@@ -530,7 +532,7 @@ def campaign_markdown(runs: list[Run]) -> list[str]:
            f"{sum(r.seeds.size for rs in sets.values() for r in rs)} seed-runs, "
            f"{sum(wall_hours(r) for rs in sets.values() for r in rs):.1f} h of process wall "
            "time in all (each set's `wall (h)`: its seeds' processes, summed, evaluations "
-           "and compiles included; one process per core).", ""]
+           "and compiles included; runs on the two cores overlap in time).", ""]
     verdict = campaign_verdict(sets, facts)
     if verdict:
         out += [f"### The recommended setting (`{VERDICT_ROW}`) against its bars", "",

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -386,6 +387,8 @@ def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data
         results.merge_seed_folders(records.load_runs([str(root)])), env_table=False)
     assert ("| hopper-mixed | 2 of 3 | s1: Q -3 <= 0 | 65.0 vs 20.0 (+45.0): pending |") in md
     assert "(+15.0): pending |" in md  # against the data's best part (50.0)
+    assert results.verdict_cell((math.nan, 0, 3), (20.0, 3, 3), ">") == (
+        "no score (every seed of one side diverged)")
     shutil.rmtree(root / cq.VERDICT_ROW)
     md = results.results_markdown(
         results.merge_seed_folders(records.load_runs([str(root)])), env_table=False)
