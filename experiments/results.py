@@ -338,7 +338,9 @@ def critic_health(run: Run, seed: int, q_max: float | None,
                   window: int = SCORE_WINDOW) -> list[str]:
     """The health criteria (DESIGN §6) one seed of ``run`` fails, from its training
     records: ``0 < Q <= q_max`` at the end (``q_max`` = r_max / (1 - gamma), skipped when
-    unknown); ``|Q(end) / Q(end - window)| <= 1.5``; the critic loss not rising over the
+    unknown); ``|Q(end) / Q(end - window)| <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times
+    its window-start value at every record of the window (stricter than DESIGN's
+    end-to-start ratio: a fall and recovery inside the window); the critic loss not rising over the
     window (its mean over the window's last tenth at most 1.5x its mean over the first
     tenth); ``|Δ ln α| < 1`` over the window (where the algorithm has an α). Empty: healthy;
     ``["no records"]`` when the run has no training records for the seed."""
@@ -354,6 +356,14 @@ def critic_health(run: Run, seed: int, q_max: float | None,
         failing.append(f"Q {q_end:.3g} > {q_max:.3g}")
     if math.isfinite(q_mid) and q_mid != 0 and abs(q_end / q_mid) > 1.5:
         failing.append(f"Q x{q_end / q_mid:.2g} over the last {window // 1000}k")
+    elif math.isfinite(q_mid) and q_mid > 0:
+        # A fall and a recovery inside the window leave the end-to-start ratio in bounds.
+        inside = (steps > mid) & (steps < end)
+        ratio = q[inside] / q_mid
+        off = np.flatnonzero((ratio < 1 / 1.5) | (ratio > 1.5))
+        if off.size:
+            i = off[np.argmax(np.abs(np.log(np.abs(ratio[off]) + 1e-12)))]
+            failing.append(f"Q x{ratio[i]:.2g} at {int(steps[inside][i]) // 1000}k")
     ls, loss = _series(run.train, seed, "train/critic_loss")
     tenth = window // 10
     first = loss[(ls > mid) & (ls <= mid + tenth)]
@@ -526,7 +536,9 @@ def campaign_markdown(runs: list[Run]) -> list[str]:
            "steps (ten at one every 5k); then mean ± std (ddof 0) over the seeds (n = seeds "
            "run). The final and the best evaluation stand beside it in each set's table, "
            "with the critic's health (DESIGN §6: 0 < Q <= r_max/(1-γ), |Q(end)/Q(end-50k)| "
-           "<= 1.5, critic loss not rising, |Δ ln α| < 1 over the last 50k). *data*: the "
+           "<= 1.5 and Q within x1/1.5..x1.5 of its 50k-before-the-end value at every "
+           "record after it, critic loss not rising, |Δ ln α| < 1 over the last 50k). "
+           "*data*: the "
            "behaviour policy's own level on that file (a mixed set's best part).", "",
            campaign_overview(sets, facts), "",
            f"{sum(r.seeds.size for rs in sets.values() for r in rs)} seed-runs, "

@@ -395,6 +395,38 @@ def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data
     assert "against its bars" not in md
 
 
+def _health(run, q: list[float], loss: list[float] | None = None,
+            alpha: list[float] | None = None, q_max: float | None = 500.0) -> list[str]:
+    """``critic_health`` of one seed whose records at 0, 5k, ..., 100k hold ``q``."""
+    steps = range(0, 100_001, 5_000)
+    loss = loss or [10.0] * len(steps)
+    alpha = alpha or [0.1] * len(steps)
+    train = [{"step": st, "seed_index": 0, "train/q_mean": v, "train/critic_loss": lo,
+              "train/alpha": a} for st, v, lo, a in zip(steps, q, loss, alpha)]
+    return results.critic_health(dataclasses.replace(run, train=train), 0, q_max)
+
+
+def test_critic_health_names_each_criterion_a_seed_fails(tmp_path, data_dir) -> None:
+    root = tmp_path / "results"
+    fake_results(root, data_dir / "hopper-mixed.hdf5")
+    run = results.merge_seed_folders(records.load_runs([str(root)]))[0]
+    flat = [50.0] * 21
+    assert _health(run, flat) == []
+    assert _health(run, flat[:-1] + [-3.0]) == ["Q -3 <= 0"]
+    assert _health(run, flat, q_max=40.0) == ["Q 50 > 40"]
+    assert _health(run, flat[:-1] + [80.0]) == ["Q x1.6 over the last 50k"]
+    # a fall to 30 at 75k and back: the end-to-start ratio alone would pass it
+    assert _health(run, flat[:15] + [30.0] + flat[16:]) == ["Q x0.6 at 75k"]
+    assert _health(run, flat[:15] + [30.0] + flat[16:-1] + [80.0]) == [
+        "Q x1.6 over the last 50k"]
+    assert _health(run, flat[:5] + [10.0] + flat[6:]) == []  # before the window
+    # the critic loss: its mean over the window's last tenth against its first tenth's
+    assert _health(run, flat, loss=[10.0] * 20 + [20.0]) == ["critic loss x2"]
+    assert _health(run, flat, loss=[10.0] * 20 + [14.0]) == []
+    assert _health(run, flat, alpha=[0.1] * 20 + [0.01]) == ["Δln α -2.3"]
+    assert _health(run, flat, alpha=[0.1] * 20 + [0.2]) == []
+
+
 def test_wall_hours_add_up_each_seeds_stretches_across_resumes(tmp_path, data_dir) -> None:
     root = tmp_path / "results"
     fake_results(root, data_dir / "hopper-mixed.hdf5")
