@@ -40,7 +40,8 @@ def status_line(s: Status, first_rate: bool = False) -> str:
     if s.critic_loss is not None:
         parts.append(f"critic {s.critic_loss:.3g}")
     if s.q_mean is not None:
-        parts.append(f"Q {s.q_mean:.3g}")
+        parts.append(f"Q {s.q_mean:.3g}" + ("" if s.q_start is None
+                                            else f" (start {s.q_start:.3g})"))
     if s.q_spread is not None:
         parts.append(f"spread {s.q_spread:.3g}"
                      + ("" if s.q_pi_spread is None else f" (pi {s.q_pi_spread:.3g})"))

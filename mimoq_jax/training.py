@@ -70,6 +70,25 @@ class LoopOptions:
     notice_seconds: float = 5.0
 
 
+# Diagnostics taken again on states where the data's episodes start, where every
+# evaluation episode starts too: on walker2d-mixed 83 % of the episode starts are short
+# random-action episodes, and a critic whose values collapse there (min-head Q ~ -20 at
+# every action, against 58 ten thousand steps earlier) left the policy standing still and
+# falling over while Q over the whole data held (BUILD_NOTES, "the fall on walker2d-mixed").
+START_DIAGNOSTICS = ("q_pi_mean", "q_pi_spread", "q_data_mean")
+
+
+def episode_start_rows(data: dict) -> np.ndarray:
+    """Rows of ``data`` (D4RL layout, row order) that begin an episode: row 0 and every row
+    after a terminal or timeout; empty when the data has no ``terminals`` / ``timeouts``."""
+    if "terminals" not in data or "timeouts" not in data:
+        return np.zeros(0, int)
+    ends = (np.asarray(data["terminals"]) != 0) | (np.asarray(data["timeouts"]) != 0)
+    if ends.size == 0:
+        return np.zeros(0, int)
+    return np.flatnonzero(np.concatenate([[True], ends[:-1]]))
+
+
 def default_record_every(eval_every: int, steps: int) -> int:
     """Ten training records per evaluation interval (per run, when shorter): a fixed step
     window, so the records of one command are the same on every machine."""
@@ -106,6 +125,7 @@ class Status:
     pessimism_ratio: float | None = None
     policy_std: float | None = None
     entropy: float | None = None
+    q_start: float | None = None  # Q at policy actions on episode-start states
 
 
 class Reporter:
@@ -243,7 +263,14 @@ class _Loop:
         rng = np.random.default_rng(opts.seed)
         n = data["rewards"].shape[0]
         picked = rng.choice(n, min(opts.diag_batch, n), replace=False)
-        self.diag_batch = {k: v[picked] for k, v in self.runner.first_copy(self.data).items()}
+        placed = self.runner.first_copy(self.data)
+        self.diag_batch = {k: v[picked] for k, v in placed.items()}
+        starts, self.start_batch = episode_start_rows(data), None
+        if starts.size:
+            # As many rows as the main batch (some drawn twice where the data has fewer
+            # starts), so the diagnostics' compiled program serves both.
+            rows = rng.choice(starts, picked.size, replace=starts.size < picked.size)
+            self.start_batch = {k: v[rows] for k, v in placed.items()}
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
@@ -413,10 +440,16 @@ class _Loop:
                    if "q_abs_max" in window_means else ""))
 
     def _diagnostics(self) -> dict:
-        """The diagnostics of the current state (computed once per step)."""
+        """The diagnostics of the current state (computed once per step), and
+        ``START_DIAGNOSTICS`` again on episode-start states as ``start_<name>``."""
         if self._diag is None or self._diag[0] != self.step:
             diag = jax.device_get(self.diagnostics(self.state, self.diag_batch,
                                                           self.keys))
+            if self.start_batch is not None:
+                at_start = jax.device_get(self.diagnostics(self.state, self.start_batch,
+                                                           self.keys))
+                diag = {**diag, **{f"start_{k}": at_start[k] for k in START_DIAGNOSTICS
+                                   if k in at_start}}
             self._diag = (self.step, {k: np.asarray(v) for k, v in diag.items()})
         return self._diag[1]
 
@@ -500,6 +533,7 @@ class _Loop:
             pessimism_ratio=live_mean(diag.get("pessimism_ratio")),
             policy_std=live_mean(diag.get("policy_std")),
             entropy=live_mean(chunk.get("entropy")),
+            q_start=live_mean(diag.get("start_q_pi_mean")),
             eta_seconds=(opts.steps - self.step) * sizer.seconds_per_step if measured else None,
             diverged=int(self.div.diverged.sum())))
 

@@ -281,5 +281,6 @@ def test_the_status_line_before_a_rate_says_measuring(dataset, tmp_path):
     assert first.updates_per_s is None and first.eta_seconds is None
     line = status_line(dataclasses.replace(first, step=20), first_rate=True)
     assert "measuring" in line and "nan" not in line and "eta" not in line
+    assert first.q_start is not None and f"(start {first.q_start:.3g})" in line
     timed = dataclasses.replace(first, step=20, updates_per_s=50.0, eta_seconds=0.4)
     assert "50 upd/s" in status_line(timed) and "eta 0 s" in status_line(timed)

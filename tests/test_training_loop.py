@@ -18,7 +18,7 @@ from mimoq_jax.config import Config
 from mimoq_jax.data import open_dataset
 from mimoq_jax.errors import UserError
 from mimoq_jax.run import RunFolder, identity_differences
-from mimoq_jax.training import LoopOptions, train
+from mimoq_jax.training import START_DIAGNOSTICS, LoopOptions, episode_start_rows, train
 from tests.conftest import Collect
 
 TINY = Config(num_members=2, hidden_dims=(16, 16), actor_hidden_dims=(16, 16), batch_size=32)
@@ -77,6 +77,10 @@ def test_records_hold_every_metric_and_diagnostic(reference):
         assert (np.shape(got) == value.shape), key  # vectors stored as lists
     for key in ("critic_loss", "alpha", "entropy", "q_mean", "q_abs_max"):
         assert np.isfinite(rec[f"train/{key}"])
+    # the same diagnostics again on episode-start states: other states, other values
+    for key in START_DIAGNOSTICS:
+        assert np.isfinite(rec[f"diag/start_{key}"])
+        assert rec[f"diag/start_{key}"] != rec[f"diag/{key}"], key
     # different seeds learn different agents
     last = [r for r in evals if r["step"] == 300]
     assert last[0]["train/critic_loss"] != last[1]["train/critic_loss"]
@@ -84,6 +88,14 @@ def test_records_hold_every_metric_and_diagnostic(reference):
     config = folder.config()
     assert config["identity"]["data"]["sha256"] and config["versions"]["jax"] == jax.__version__
     assert config["source"] == "file"
+
+
+def test_episode_start_rows_follow_every_terminal_and_timeout() -> None:
+    data = {"terminals": np.array([0, 0, 1, 0, 0, 0, 1], bool),
+            "timeouts": np.array([0, 0, 0, 0, 1, 0, 0], bool)}
+    assert episode_start_rows(data).tolist() == [0, 3, 5]
+    assert episode_start_rows({"rewards": np.zeros(3)}).size == 0
+    assert episode_start_rows({"terminals": np.zeros(0), "timeouts": np.zeros(0)}).size == 0
 
 
 def test_stop_checkpoints_at_once_and_the_resumed_run_equals_an_uninterrupted_one(
