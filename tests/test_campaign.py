@@ -330,10 +330,22 @@ def fake_results(root: Path, data: Path) -> None:
         shutil.rmtree(p)
 
 
+def campaign_runs(root: Path) -> list[records.Run]:
+    """The runs under a results root as the table reads them: one per ``<row>/<set>``."""
+    return results.merge_seed_folders(records.load_runs([str(root)]))
+
+
+@pytest.fixture()
+def alpha_run(tmp_path: Path, data_dir: Path) -> records.Run:
+    """``fake_results``' first row (alpha, 3 seeds) on hopper-mixed."""
+    fake_results(tmp_path / "results", data_dir / "hopper-mixed.hdf5")
+    return campaign_runs(tmp_path / "results")[0]
+
+
 def test_campaign_table_shows_data_parts_final_best_and_budgets(tmp_path, data_dir) -> None:
     root = tmp_path / "results"
     fake_results(root, data_dir / "hopper-mixed.hdf5")
-    runs = results.merge_seed_folders(records.load_runs([str(root)]))
+    runs = campaign_runs(root)
     assert [(r.row, r.set_name, r.seeds.tolist()) for r in runs] == [
         ("alpha", "hopper-mixed", [0, 1, 2]), ("beta", "hopper-mixed", [0, 1])]
     md = results.results_markdown(runs, env_table=False)
@@ -371,7 +383,7 @@ def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data
         for i, score in enumerate(scores):
             write_fake_run(root / row / "hopper-mixed" / f"seed{i}", data,
                            dict.fromkeys(steps, score), q=q)
-    runs = results.merge_seed_folders(records.load_runs([str(root)]))
+    runs = campaign_runs(root)
     md = results.results_markdown(runs, env_table=False)
     assert ("| set | seeds | critic health | > bc | >= td3_bc | > mimoq_k1 | "
             ">= data (best part) |") in md
@@ -383,15 +395,13 @@ def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data
     shutil.rmtree(root / cq.VERDICT_ROW / "hopper-mixed" / "seed1")
     write_fake_run(root / cq.VERDICT_ROW / "hopper-mixed" / "seed1", data,
                    dict.fromkeys(steps, 70.0), q=-3.0)
-    md = results.results_markdown(
-        results.merge_seed_folders(records.load_runs([str(root)])), env_table=False)
+    md = results.results_markdown(campaign_runs(root), env_table=False)
     assert ("| hopper-mixed | 2 of 3 | s1: Q -3 <= 0 | 65.0 vs 20.0 (+45.0): pending |") in md
     assert "(+15.0): pending |" in md  # against the data's best part (50.0)
     assert results.verdict_cell((math.nan, 0, 3), (20.0, 3, 3), ">") == (
         "no score (every seed of one side diverged)")
     shutil.rmtree(root / cq.VERDICT_ROW)
-    md = results.results_markdown(
-        results.merge_seed_folders(records.load_runs([str(root)])), env_table=False)
+    md = results.results_markdown(campaign_runs(root), env_table=False)
     assert "against its bars" not in md
 
 
@@ -406,10 +416,8 @@ def _health(run, q: list[float], loss: list[float] | None = None,
     return results.critic_health(dataclasses.replace(run, train=train), 0, q_max)
 
 
-def test_critic_health_names_each_criterion_a_seed_fails(tmp_path, data_dir) -> None:
-    root = tmp_path / "results"
-    fake_results(root, data_dir / "hopper-mixed.hdf5")
-    run = results.merge_seed_folders(records.load_runs([str(root)]))[0]
+def test_critic_health_names_each_criterion_a_seed_fails(alpha_run) -> None:
+    run = alpha_run
     flat = [50.0] * 21
     assert _health(run, flat) == []
     assert _health(run, flat[:-1] + [-3.0]) == ["Q -3 <= 0"]
@@ -427,10 +435,8 @@ def test_critic_health_names_each_criterion_a_seed_fails(tmp_path, data_dir) -> 
     assert _health(run, flat, alpha=[0.1] * 20 + [0.2]) == []
 
 
-def test_wall_hours_add_up_each_seeds_stretches_across_resumes(tmp_path, data_dir) -> None:
-    root = tmp_path / "results"
-    fake_results(root, data_dir / "hopper-mixed.hdf5")
-    run = results.merge_seed_folders(records.load_runs([str(root)]))[0]
+def test_wall_hours_add_up_each_seeds_stretches_across_resumes(alpha_run) -> None:
+    run = alpha_run
     # seed 0: 1,800 s, then a resume that ran 900 s more; seed 1: 3,600 s in one stretch.
     train = [{"step": st, "wall_time": w, "seed_index": seed} for seed, st, w in (
         (0, 10, 600.0), (1, 10, 1200.0), (0, 20, 1800.0), (0, 30, 300.0), (1, 30, 3600.0),
@@ -444,7 +450,7 @@ def test_wall_hours_add_up_each_seeds_stretches_across_resumes(tmp_path, data_di
 def test_campaign_curves_and_corrupt_line_warning(tmp_path, data_dir) -> None:
     root, out = tmp_path / "results", tmp_path / "docs" / "campaign"
     fake_results(root, data_dir / "hopper-mixed.hdf5")
-    runs = results.merge_seed_folders(records.load_runs([str(root)]))
+    runs = campaign_runs(root)
     assert plot.panel_title(runs[0]) == "hopper-mixed.hdf5 (--env=hopper-medium-replay)"
     assert plot.data_references(runs) == {"set:hopper-mixed": ("data: policy part (pol)", 50.0)}
     bad = root / "beta" / "hopper-mixed" / "seed1" / records.EVAL_FILE
