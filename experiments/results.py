@@ -339,8 +339,8 @@ def critic_health(run: Run, seed: int, q_max: float | None,
     """The health criteria (DESIGN §6) one seed of ``run`` fails, from its training
     records: ``0 < Q <= q_max`` at the end (``q_max`` = r_max / (1 - gamma), skipped when
     unknown); ``|Q(end) / Q(end - window)| <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times
-    its window-start value at every record of the window (stricter than DESIGN's
-    end-to-start ratio: a fall and recovery inside the window); the critic loss not rising over the
+    its window-start value at every record of the window, the end included (stricter than
+    DESIGN's end-to-start ratio: a fall and recovery inside it, or a fall at its end); the critic loss not rising over the
     window (its mean over the window's last tenth at most 1.5x its mean over the first
     tenth); ``|Δ ln α| < 1`` over the window (where the algorithm has an α). Empty: healthy;
     ``["no records"]`` when the run has no training records for the seed."""
@@ -357,8 +357,10 @@ def critic_health(run: Run, seed: int, q_max: float | None,
     if math.isfinite(q_mid) and q_mid != 0 and abs(q_end / q_mid) > 1.5:
         failing.append(f"Q x{q_end / q_mid:.2g} over the last {window // 1000}k")
     elif math.isfinite(q_mid) and q_mid > 0:
-        # A fall and a recovery inside the window leave the end-to-start ratio in bounds.
-        inside = (steps > mid) & (steps < end)
+        # A fall and a recovery inside the window leave the end-to-start ratio in bounds,
+        # and that ratio has no lower bound, so the end record is tested here as well
+        # (unless the sign test above has already named it).
+        inside = (steps > mid) & ((steps < end) | (q_end > 0))
         ratio = q[inside] / q_mid
         off = np.flatnonzero((ratio < 1 / 1.5) | (ratio > 1.5))
         if off.size:

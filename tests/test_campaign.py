@@ -427,6 +427,9 @@ def test_critic_health_names_each_criterion_a_seed_fails(alpha_run) -> None:
     assert _health(run, flat[:15] + [30.0] + flat[16:]) == ["Q x0.6 at 75k"]
     assert _health(run, flat[:15] + [30.0] + flat[16:-1] + [80.0]) == [
         "Q x1.6 over the last 50k"]
+    # a fall at the last record only: the end-to-start ratio has no lower bound
+    assert _health(run, flat[:-1] + [30.0]) == ["Q x0.6 at 100k"]
+    assert _health(run, flat[:-1] + [40.0]) == []
     assert _health(run, flat[:5] + [10.0] + flat[6:]) == []  # before the window
     # the critic loss: its mean over the window's last tenth against its first tenth's
     assert _health(run, flat, loss=[10.0] * 20 + [20.0]) == ["critic loss x2"]
