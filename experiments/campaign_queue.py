@@ -121,6 +121,9 @@ ROWS: tuple[Row, ...] = (
     Row("edac", ("--algo=edac", "--K=10"), MIXED_AND_CHEETAH, 0, 100_000),
     Row("mimoq", (), ALL_SETS, 0, 100_000, "mimoq"),  # as the README recommends it
     Row("mimoq_k1", ("--K=1",), (*MIXED, "walker2d-trpo"), 0, 100_000, "mimoq"),
+    # The default until 2026-12-24 on the mixed sets (K = 10 there; K = 5 since): the same
+    # setting at the paper's K, beside the default.
+    Row("mimoq_k10", ("--K=10",), MIXED, 0, 100_000, "mimoq"),
     Row("mimoq_paper", ("--preset=paper",), MIXED_AND_CHEETAH, 0, 100_000, "mimoq"),
     # The default until 2026-12-22, kept at one seed per mixed set beside the new default.
     Row("mimoq_paper_ln", ("--preset=paper_ln",), MIXED, 1, 100_000, "mimoq"),

@@ -412,6 +412,19 @@ VARIANTS["mimoq"]["ln_sqmean"] = {
               "sets (medium-replay), the other kinds not"}
        for kind in ("medium", "medium-replay", "medium-expert", "expert")},
 }
+# K = 5 on medium-replay data, as the paper searched K per dataset in [2, 20]. On
+# walker2d-mixed K = 10's min over heads drove Q on the episode-start states below zero
+# (all rewards positive), the actor's data term then won there and the policy fell at some
+# evaluations (0.2 on both seeds probed); at K = 5 (Royston 1.19 against 1.56) the same
+# seeds scored 101.4 and 93.6 against 64.6 and 72.6, start-state Q stayed positive, and on
+# hopper-mixed K = 5 held as K = 10 did (BUILD_NOTES, "K = 5 on the mixed sets"). Other
+# kinds keep K = 10: not probed.
+_SQMEAN_MIXED_K = 5
+VARIANTS["mimoq"]["ln_sqmean"]["medium-replay"] = {
+    "beta": _SQMEAN_BETA, "num_members": _SQMEAN_MIXED_K,
+    "reason": VARIANTS["mimoq"]["ln_sqmean"]["medium-replay"]["reason"] + "; K = 5: at K = "
+    "10 the min over heads drove Q on walker2d-mixed's episode-start states below zero "
+    "and the policy fell (BUILD_NOTES, \"K = 5 on the mixed sets\")"}
 PAPER_PRESET = "paper"
 # The preset a run gets without ``preset=``; every algorithm not named here: "paper".
 DEFAULT_PRESET: dict[str, str] = {"mimoq": "ln_sqmean"}

@@ -100,9 +100,9 @@ def test_queue_rows_sets_and_the_exact_command() -> None:
     runs = cq.queue(list(cq.ROWS))
     mixed_runs = sum(r.seeds_on(s) for r in cq.ROWS for s in r.sets if s in cq.MIXED)
     single_runs = sum(r.seeds_on(s) for r in cq.ROWS for s in r.sets if s not in cq.MIXED)
-    # 11 rows x 2 mixed sets x 3 seeds, the earlier default's one seed on each mixed set,
+    # 12 rows x 2 mixed sets x 3 seeds, the earlier default's one seed on each mixed set,
     # and 2 seeds of 4 rows x 4 sets + 4 more single-policy sets.
-    assert len(runs) == mixed_runs + single_runs == 11 * 2 * 3 + 2 + 2 * (4 * 4 + 4) == 108
+    assert len(runs) == mixed_runs + single_runs == 12 * 2 * 3 + 2 + 2 * (4 * 4 + 4) == 114
     assert [r.key for r in runs if r.row.name == "mimoq_paper_ln"] == [
         f"mimoq_paper_ln/{s}/seed0" for s in cq.MIXED]
     # Every baseline on the mixed sets first, then the MIMO-Q rows there, then the
@@ -123,6 +123,8 @@ def test_queue_rows_sets_and_the_exact_command() -> None:
     assert budgets["cql"] == 50_000 and budgets["pbrl"] == 20_000 and budgets["edac"] == 100_000
     assert {r.set_name for r in runs if r.row.name == "mimoq_k1"} == {
         "hopper-mixed", "walker2d-mixed", "walker2d-trpo"}
+    assert [r.key for r in runs if r.row.name == "mimoq_k10"] == [
+        f"mimoq_k10/{s}/seed{i}" for i in range(3) for s in cq.MIXED]
     run = next(r for r in runs if r.key == "mimoq/hopper-mixed/seed0")
     # As the lead started it by hand: the same command resumes that folder.
     assert " ".join(cq.train_argv(run, cq.Layout())) == (

@@ -109,11 +109,12 @@ def test_mimoq_paper_and_variant_presets():
             **preset_for("mimoq", kind, preset="paper"), "critic_layer_norm": True,
             "alpha_max": 1.0, "action_clip_eps": 0.01}
     # ln_sqmean, the default: paper_ln with the data term's std left out, at 0.8 x mean|Q|;
-    # 0 on random.
+    # 0 on random; K = 5 on medium-replay.
     for kind in DATASET_KINDS:
         sq = preset_for("mimoq", kind)
         assert sq == {**preset_for("mimoq", kind, preset="paper_ln"), "bc_term": "squashed_mean",
-                      "beta_q_scaled": True, "beta": 0.0 if kind == "random" else 0.8}, kind
+                      "beta_q_scaled": True, "beta": 0.0 if kind == "random" else 0.8,
+                      "num_members": 5 if kind == "medium-replay" else 10}, kind
     with pytest.raises(ValueError, match="no preset 'qscaled'"):
         preset_for("cql", "medium", preset="qscaled")
     assert all("reason" in e for v in VARIANTS.values() for t in v.values() for e in t.values())
