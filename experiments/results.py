@@ -340,10 +340,11 @@ def critic_health(run: Run, seed: int, q_max: float | None,
     records: ``0 < Q <= q_max`` at the end (``q_max`` = r_max / (1 - gamma), skipped when
     unknown); ``|Q(end) / Q(end - window)| <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times
     its window-start value at every record of the window, the end included (stricter than
-    DESIGN's end-to-start ratio: a fall and recovery inside it, or a fall at its end); the critic loss not rising over the
-    window (its mean over the window's last tenth at most 1.5x its mean over the first
-    tenth); ``|Δ ln α| < 1`` over the window (where the algorithm has an α). Empty: healthy;
-    ``["no records"]`` when the run has no training records for the seed."""
+    DESIGN's end-to-start ratio: a fall and recovery inside it, or a fall at its end); the
+    critic loss not rising over the window (its mean over the window's last tenth at most
+    1.5x its mean over the first tenth); ``|Δ ln α| < 1`` over the window (where the
+    algorithm has an α). Empty: healthy; ``["no records"]`` when the run has no training
+    records for the seed."""
     steps, q = _series(run.train, seed, "train/q_mean")
     if not steps.size:
         return ["no records"]

@@ -394,9 +394,9 @@ VARIANTS["mimoq"]["paper_ln"] = {
     for key, entry in PRESETS["mimoq"].items()}
 # The recommended MIMO-Q (the default): paper_ln with the data term's std left out, beta
 # weighing -||a - tanh(mean(s))||^2 / 2 instead of log pi(a|s), at 0.8 x mean|Q| (TD3-BC's
-# alpha = 2.5 for its squared error, with the Gaussian's 1/2). Not in the paper. On walker2d-mixed the likelihood of a mixture with
-# uniform actions held the policy's std at ~0.9 and the policy at 9-13 for 60k steps, at K
-# = 10 and at K = 2 alike; this form's probe averaged 91.2 over 20k-40k there, and 68.9 on
+# alpha = 2.5 for its squared error, with the Gaussian's 1/2). Not in the paper. On
+# walker2d-mixed the likelihood of a mixture with uniform actions held the policy's std at
+# ~0.9 and the policy at 9-13 for 60k steps, at K = 10 and at K = 2 alike; this form's probe averaged 91.2 over 20k-40k there, and 68.9 on
 # hopper-mixed (paper_ln 74.8), whose Q fell 82 -> 70 at a pessimism ratio of 1.4-1.6
 # (BUILD_NOTES, "What fails on walker2d-mixed").
 _SQMEAN_BETA = 0.8
