@@ -396,9 +396,10 @@ VARIANTS["mimoq"]["paper_ln"] = {
 # weighing -||a - tanh(mean(s))||^2 / 2 instead of log pi(a|s), at 0.8 x mean|Q| (TD3-BC's
 # alpha = 2.5 for its squared error, with the Gaussian's 1/2). Not in the paper. On
 # walker2d-mixed the likelihood of a mixture with uniform actions held the policy's std at
-# ~0.9 and the policy at 9-13 for 60k steps, at K = 10 and at K = 2 alike; this form's probe averaged 91.2 over 20k-40k there, and 68.9 on
-# hopper-mixed (paper_ln 74.8), whose Q fell 82 -> 70 at a pessimism ratio of 1.4-1.6
-# (BUILD_NOTES, "What fails on walker2d-mixed").
+# ~0.9 and the policy at 9-13 for 60k steps, at K = 10 and at K = 2 alike; this form's
+# probe averaged 91.2 over 20k-40k there, and 68.9 on hopper-mixed (paper_ln 74.8), whose Q
+# fell 82 -> 70 at a pessimism ratio of 1.4-1.6 (BUILD_NOTES, "What fails on
+# walker2d-mixed").
 _SQMEAN_BETA = 0.8
 VARIANTS["mimoq"]["ln_sqmean"] = {
     "*": {**VARIANTS["mimoq"]["paper_ln"]["*"], "bc_term": "squashed_mean",
@@ -420,11 +421,10 @@ VARIANTS["mimoq"]["ln_sqmean"] = {
 # hopper-mixed K = 5 held as K = 10 did (BUILD_NOTES, "K = 5 on the mixed sets"). Other
 # kinds keep K = 10: not probed.
 _SQMEAN_MIXED_K = 5
-VARIANTS["mimoq"]["ln_sqmean"]["medium-replay"] = {
-    "beta": _SQMEAN_BETA, "num_members": _SQMEAN_MIXED_K,
-    "reason": VARIANTS["mimoq"]["ln_sqmean"]["medium-replay"]["reason"] + "; K = 5: at K = "
-    "10 the min over heads drove Q on walker2d-mixed's episode-start states below zero "
-    "and the policy fell (BUILD_NOTES, \"K = 5 on the mixed sets\")"}
+_replay = VARIANTS["mimoq"]["ln_sqmean"]["medium-replay"]
+_replay.update(num_members=_SQMEAN_MIXED_K, reason=_replay["reason"] + "; K = 5: at K = 10 "
+               "the min over heads drove Q on walker2d-mixed's episode-start states below "
+               "zero and the policy fell (BUILD_NOTES, \"K = 5 on the mixed sets\")")
 PAPER_PRESET = "paper"
 # The preset a run gets without ``preset=``; every algorithm not named here: "paper".
 DEFAULT_PRESET: dict[str, str] = {"mimoq": "ln_sqmean"}
