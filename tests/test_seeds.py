@@ -165,3 +165,12 @@ def test_sharded_equals_unsharded(sharded_run):
         pytest.fail(f"sharded check timed out:\n{output}")
     assert sharded_run.returncode == 0, output
     assert output.strip().splitlines()[-1] == "OK", output
+
+
+def test_first_of_many_seeds_is_the_one_seed_run():
+    """README, "Sweeps in one process": ``--seeds=n --seed=s`` repeats the run ``--seed=s``
+    in its first seed only; its second is not the run ``--seed=s+1``."""
+    many = np.asarray(seed_keys(1, 3))
+    np.testing.assert_array_equal(many[0], np.asarray(seed_keys(1, 1))[0])
+    assert not np.array_equal(many[1], np.asarray(seed_keys(2, 1))[0])
+    assert len({tuple(k) for k in many}) == 3
