@@ -219,11 +219,25 @@ def divergence_threshold(rewards: np.ndarray, gamma: float, horizon: int) -> flo
     return 1e6 * r_max * (1.0 / (1.0 - gamma) if gamma < 1.0 else horizon)
 
 
-def q_bounds(rewards: np.ndarray, gamma: float, horizon: int) -> tuple[float, float]:
-    """``[r_min / (1 - gamma), r_max / (1 - gamma)]``: where any policy's discounted return,
-    and so a sound Q, must lie (``horizon`` steps of the reward instead when gamma = 1)."""
+def q_bounds(rewards: np.ndarray, gamma: float, horizon: int,
+             terminates: bool = False) -> tuple[float, float]:
+    """Where any policy's discounted return, and so a sound Q, must lie:
+    ``[r_min / (1 - gamma), r_max / (1 - gamma)]`` (``horizon`` steps of the reward instead
+    when gamma = 1). Where episodes can end (``terminates``: the data has terminal rows) a
+    return may be a single step's reward, so a positive r_min bounds Q from below by r_min
+    itself, not by r_min / (1 - gamma) (and a negative r_max from above by r_max): on
+    Hopper data whose every reward is positive a critic at 50 is sound, with r_min / (1 -
+    gamma) at 80."""
     scale = 1.0 / (1.0 - gamma) if gamma < 1.0 else float(horizon)
-    return float(np.min(rewards)) * scale, float(np.max(rewards)) * scale
+    lo, hi = float(np.min(rewards)), float(np.max(rewards))
+    if terminates:
+        return min(lo, lo * scale), max(hi, hi * scale)
+    return lo * scale, hi * scale
+
+
+def has_terminals(data: dict) -> bool:
+    """Whether any row of ``data`` (D4RL layout) ends its episode in a terminal state."""
+    return bool(np.any(np.asarray(data.get("terminals", ())) != 0))
 
 
 # How far outside ``q_bounds`` a mean Q may stray before the loop warns: a tenth of the

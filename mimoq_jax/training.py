@@ -119,7 +119,7 @@ class Status:
     score: tuple[float, float, int]
     eta_seconds: float | None
     diverged: int
-    q_out_of_bounds: int = 0  # rows whose mean Q left r_min/(1-gamma) .. r_max/(1-gamma)
+    q_out_of_bounds: int = 0  # rows whose mean Q left ``records.q_bounds``
     # What shows a runaway coming (None where the agent has no such figure): the min over
     # heads' pessimism per backup over the mean reward, the policy's std and entropy.
     pessimism_ratio: float | None = None
@@ -196,7 +196,9 @@ def train(agent: Any, dataset: Any, grid: list[dict], opts: LoopOptions, folder:
     # In the agent's reward units (its transforms), as its Q is.
     stats = getattr(agent, "stats", None) or DataStats()
     rewards = stats.scale_rewards(np.asarray(dataset.data["rewards"], np.float32))
-    recorded["q_bounds"] = list(records.q_bounds(rewards, cfg.gamma, opts.max_episode_steps))
+    recorded["q_bounds"] = list(records.q_bounds(
+        rewards, cfg.gamma, opts.max_episode_steps,
+        terminates=records.has_terminals(dataset.data)))
     procs.open(folder, run_identity(cfg, grid, opts, dataset), recorded)
     if procs.leader:
         for warning in recorded["warnings"]:
@@ -510,7 +512,7 @@ class _Loop:
                 f"warning: step {self.step}: mean Q {q_mean[row]:.4g} of row {run_row} "
                 f"({records.run_name(self.grid[run_row // self.opts.seeds])}, seed "
                 f"{run_row % self.opts.seeds}) is outside [{lo:.4g}, {hi:.4g}] "
-                f"(r_min/(1-gamma), r_max/(1-gamma)) by more than "
+                f"(the bounds of any return under the data's rewards) by more than "
                 f"{records.Q_BOUNDS_MARGIN:.0%} of its width: the critic is running away")
         self.q_outside = outside
 

@@ -163,6 +163,16 @@ def test_q_bounds_and_the_margin():
     assert records.q_bounds(np.array([-1.0, 2.0, 5.0]), 0.99, 1000) == pytest.approx(
         (-100.0, 500.0))
     assert records.q_bounds(np.array([1.0, 2.0]), 1.0, 50) == (50.0, 100.0)
+    # Where episodes end, one step's reward is a return: a positive r_min bounds Q by
+    # itself, a negative r_max likewise; the other sides keep the 1 / (1 - gamma) scale.
+    assert records.q_bounds(np.array([0.8, 5.0]), 0.99, 1000, terminates=True) == (
+        pytest.approx(0.8), pytest.approx(500.0))
+    assert records.q_bounds(np.array([-3.0, -1.0]), 0.99, 1000, terminates=True) == (
+        pytest.approx(-300.0), pytest.approx(-1.0))
+    assert records.q_bounds(np.array([-1.0, 5.0]), 0.99, 1000, terminates=True) == (
+        pytest.approx(-100.0), pytest.approx(500.0))
+    assert records.has_terminals({"terminals": np.array([0, 0, 1], bool)})
+    assert not records.has_terminals({"terminals": np.zeros(3, bool)})
     out = records.q_out_of_bounds(np.array([-159.0, -161.0, 559.0, 561.0, np.nan]),
                                   (-100.0, 500.0))
     assert out.tolist() == [False, True, False, True, True]
