@@ -415,11 +415,11 @@ VARIANTS["mimoq"]["ln_sqmean"] = {
 }
 # K = 5 on medium-replay data, as the paper searched K per dataset in [2, 20]. On
 # walker2d-mixed K = 10's min over heads drove Q on the episode-start states below zero
-# (all rewards positive), the actor's data term then won there and the policy fell at some
-# evaluations (0.2 on both seeds probed); at K = 5 (Royston 1.19 against 1.56) the same
-# seeds scored 101.4 and 93.6 against 64.6 and 72.6, start-state Q stayed positive, and on
-# hopper-mixed K = 5 held as K = 10 did (BUILD_NOTES, "K = 5 on the mixed sets"). Other
-# kinds keep K = 10: not probed.
+# (the mean reward 2.65), the actor's data term then won there and the policy fell at some
+# evaluations (0.2 on two of three seeds); at K = 5 (Royston 1.19 against 1.56) start-state
+# Q stayed positive and three seeds scored 99.5 +- 1.7 against 78.6 +- 14.5, and on
+# hopper-mixed K = 5 held (77.5 +- 0.5 against 78.8 +- 0.7) (BUILD_NOTES, "K = 5 on the
+# mixed sets"; README, "Results campaign"). Other kinds keep K = 10: not probed.
 _SQMEAN_MIXED_K = 5
 _replay = VARIANTS["mimoq"]["ln_sqmean"]["medium-replay"]
 _replay.update(num_members=_SQMEAN_MIXED_K, reason=_replay["reason"] + "; K = 5: at K = 10 "
