@@ -73,6 +73,20 @@ def short_labels(runs: list[Run]) -> dict[int, str]:
     return names
 
 
+def curve_label(run: Run, short: dict[int, str]) -> str:
+    """A curve's name: the campaign row, else the short label (``short_labels``)."""
+    return run.row or short[id(run)]
+
+
+def curve_colours(runs: list[Run], short: dict[int, str]) -> dict[str, tuple]:
+    """One colour per curve name across every panel, so a row reads the same on every
+    set: tab10 while there are at most ten names, tab20 beyond."""
+    import matplotlib
+    names = sorted({curve_label(r, short) for r in runs})
+    cmap = matplotlib.colormaps["tab10" if len(names) <= 10 else "tab20"]
+    return {name: cmap(i % cmap.N) for i, name in enumerate(names)}
+
+
 def _figure(panels: int):
     import matplotlib
     matplotlib.use("Agg")  # files only, no display
@@ -128,14 +142,16 @@ def plot_learning_curves(runs: list[Run], path: Path,
     own = data_references(runs)
     plt, fig, axes = _figure(len(panels))
     short = short_labels(runs)
+    colours = curve_colours(runs, short)
     for ax, panel in zip(axes.flat, panels):
         mine = [r for r in runs if panel_of(r) == panel]
         mine.sort(key=lambda r: r.row or "")
-        for i, run in enumerate(mine):
-            label = (run.row or short[id(run)]) + f" (n={run.seeds.size})"
+        for run in mine:
+            name = curve_label(run, short)
+            label = name + f" (n={run.seeds.size})"
             if run.diverged_seeds:
                 label += f", {len(run.diverged_seeds)} diverged"
-            _band(ax, run.steps, run.scores, plt.cm.tab10(i % 10), label)
+            _band(ax, run.steps, run.scores, colours[name], label)
         theirs = next((paper(r) for r in mine if paper(r) is not None), None)
         if theirs is not None:
             ax.axhline(theirs, color="0.3", ls=":", lw=1.2,

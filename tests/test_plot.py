@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -252,3 +253,25 @@ def test_data_own_column_is_the_files_complete_episodes(tmp_path: Path) -> None:
     assert all(line.endswith("| 105.0 |") for line in md.splitlines()[2:])
     path.unlink()
     assert levels.data_own_score(run) is None
+
+
+def test_a_row_has_one_colour_on_every_panel(runs, tmp_path: Path, monkeypatch) -> None:
+    """A campaign row drawn on two sets keeps its colour although each panel holds a
+    different set of rows (bc only on one set), and different rows never share one."""
+    a, _, _, _ = runs
+    base = records.load_runs([str(a)])[0]
+    made = [dataclasses.replace(base, row=row, set_name=set_name)
+            for row, set_name in (("bc", "hopper-mixed"), ("mimoq", "hopper-mixed"),
+                                  ("mimoq", "hopper-trpo"), ("td3_bc", "hopper-trpo"))]
+    short = plot.short_labels(made)
+    colours = plot.curve_colours(made, short)
+    assert set(colours) == {"bc", "mimoq", "td3_bc"}
+    assert len(set(colours.values())) == 3
+    assert [plot.curve_label(r, short) for r in made] == ["bc", "mimoq", "mimoq", "td3_bc"]
+    drawn = []
+    monkeypatch.setattr(plot, "_band", lambda ax, x, v, colour, label: drawn.append(
+        (label.split(" ")[0], colour)))
+    plot.plot_learning_curves(made, tmp_path / "curves.png")
+    assert len(drawn) == 4 and all(colour == colours[name] for name, colour in drawn)
+    many = [dataclasses.replace(base, row=f"row{i:02d}") for i in range(12)]
+    assert len(set(plot.curve_colours(many, plot.short_labels(many)).values())) == 12
