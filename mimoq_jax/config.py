@@ -419,7 +419,9 @@ VARIANTS["mimoq"]["ln_sqmean"] = {
 # evaluations (0.2 on two of three seeds); at K = 5 (Royston 1.19 against 1.56) start-state
 # Q stayed positive and three seeds scored 99.5 +- 1.7 against 78.6 +- 14.5, and on
 # hopper-mixed K = 5 held (77.5 +- 0.5 against 78.8 +- 0.7) (BUILD_NOTES, "K = 5 on the
-# mixed sets"; README, "Results campaign"). Other kinds keep K = 10: not probed.
+# mixed sets"; README, "Results campaign"). Other kinds keep K = 10: on halfcheetah-trpo
+# (medium) a K = 5 seed tied K = 10's score with a steadier critic, a tie that does not move
+# the default; the other kinds were not probed.
 _SQMEAN_MIXED_K = 5
 _replay = VARIANTS["mimoq"]["ln_sqmean"]["medium-replay"]
 _replay.update(num_members=_SQMEAN_MIXED_K, reason=_replay["reason"] + "; K = 5: at K = 10 "
