@@ -73,6 +73,9 @@ flags.DEFINE_list("algorithms", None, "Algorithms of the Table 3 section (defaul
 flags.DEFINE_integer("algorithm_steps", None, "Gradient steps per call in the Table 3 "
                      "section (default 20; quick 4).")
 flags.DEFINE_integer("batch_size", 256, "Mini-batch B (split rounds it to a multiple of K).")
+flags.DEFINE_bool("critic_layer_norm", False, "A LayerNorm after every hidden ReLU of every "
+                  "critic variant, as MIMO-Q's default preset trains (off: the bare "
+                  "architectures the paper compares).")
 flags.DEFINE_list("hidden", ["256", "256", "256"], "Hidden widths of critic and actor.")
 flags.DEFINE_integer("obs_dim", 11, "Observation size (Hopper: 11; HalfCheetah: 17).")
 flags.DEFINE_integer("act_dim", 3, "Action size (Hopper: 3; HalfCheetah: 6).")
@@ -117,6 +120,7 @@ def settings_from_flags():
                             + f", or leave --{name} out for the default")
     for name in INT_LISTS:
         overrides[name] = positive_ints(name, getattr(FLAGS, name))
+    overrides["critic_layer_norm"] = FLAGS.critic_layer_norm
     overrides["sections"] = (None if FLAGS.sections is None
                              else tuple(s.strip() for s in FLAGS.sections))
     overrides["algorithms"] = (None if FLAGS.algorithms is None

@@ -270,11 +270,21 @@ def split_members(x: jax.Array, num_members: int) -> jax.Array:
     return x.reshape((num_members, x.shape[0] // num_members) + x.shape[1:])
 
 
-def mimo_param_count(dims: Sequence[int], num_members: int) -> int:
-    """``sum_layers (mn + K(m + 2n))`` for layer sizes ``dims = (in, h1, ..., out)``."""
-    return sum(m * n + num_members * (m + 2 * n) for m, n in zip(dims[:-1], dims[1:]))
+def _layer_norm_count(dims: Sequence[int]) -> int:
+    """A scale and an offset per feature of every hidden layer."""
+    return sum(2 * n for n in dims[1:-1])
 
 
-def ensemble_param_count(dims: Sequence[int], num_members: int) -> int:
-    """``K sum_layers (mn + n)`` for a naive ensemble of dense nets."""
-    return num_members * sum(m * n + n for m, n in zip(dims[:-1], dims[1:]))
+def mimo_param_count(dims: Sequence[int], num_members: int, layer_norm: bool = False) -> int:
+    """``sum_layers (mn + K(m + 2n))`` for layer sizes ``dims = (in, h1, ..., out)``, plus
+    ``2n`` per hidden layer with ``layer_norm`` (shared by the members, as ``W`` is)."""
+    return (sum(m * n + num_members * (m + 2 * n) for m, n in zip(dims[:-1], dims[1:]))
+            + (_layer_norm_count(dims) if layer_norm else 0))
+
+
+def ensemble_param_count(dims: Sequence[int], num_members: int,
+                         layer_norm: bool = False) -> int:
+    """``K sum_layers (mn + n)`` for a naive ensemble of dense nets, plus ``K 2n`` per hidden
+    layer with ``layer_norm`` (each member its own)."""
+    return num_members * (sum(m * n + n for m, n in zip(dims[:-1], dims[1:]))
+                          + (_layer_norm_count(dims) if layer_norm else 0))

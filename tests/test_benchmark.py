@@ -9,6 +9,7 @@ figure.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -21,7 +22,8 @@ import pytest
 
 from experiments.benchmarking import profiling, resolve
 from experiments.benchmarking.end_to_end import overall_rate
-from experiments.benchmarking.fixtures import ALGO_OF_CRITIC, synthetic_data
+from experiments.benchmarking.fixtures import (ALGO_OF_CRITIC, build_agent, fresh_state,
+                                               synthetic_data, variant_config)
 from experiments.benchmarking.report import format_report, to_jsonable
 from experiments.benchmarking.seed_candidates import lax_map_chunk
 from experiments.benchmarking.sections import argmin_speedup_bound
@@ -51,6 +53,25 @@ def test_resolve_fills_defaults_and_keeps_overrides():
         ("mimo-tile", "mimo", "tile"), ("ensemble", "ensemble", "tile"))
     with pytest.raises(ValueError, match="variants: unknown"):
         resolve({"variants": ("mimo-tile", "nope")})
+
+
+def test_layer_norm_reaches_every_critic_variant():
+    """``critic_layer_norm`` puts a LayerNorm into every variant's critic (MIMO and the
+    ensemble alike: the ratios stay like for like); off by default."""
+    assert not resolve({}, quick=True).critic_layer_norm
+    settings = resolve({"critic_layer_norm": True, "hidden": (8,), "batch_size": 8},
+                       quick=True)
+
+    def layer_norms(config):
+        params = fresh_state(build_agent(config, settings.obs_dim,
+                                         settings.act_dim)).critic_params
+        paths = jax.tree_util.tree_flatten_with_path(params)[0]
+        return [p for p, _ in paths if "LayerNorm" in jax.tree_util.keystr(p)]
+
+    for name, critic, batching in settings.variant_rows():
+        assert layer_norms(variant_config(settings, critic, batching, 2)), name
+        bare = dataclasses.replace(settings, critic_layer_norm=False)
+        assert not layer_norms(variant_config(bare, critic, batching, 2)), name
 
 
 # -------------------------------------------------------------- seed candidates
@@ -100,11 +121,14 @@ def test_to_jsonable():
 
 def test_critic_formula_is_the_networks_and_matches_the_parameters():
     for critic, k in (("mimo", 1), ("mimo", 5), ("ensemble", 3)):
-        agent = make_agent(Config(algo=ALGO_OF_CRITIC[critic], num_members=k,
-                                  hidden_dims=(16, 8), actor_hidden_dims=(8,)), 4, 2)
-        params = jax.eval_shape(agent.init, jax.random.PRNGKey(0)).critic_params
-        count = profiling.critic_param_formula(critic, profiling.layer_dims(6, (16, 8)), k)
-        assert profiling.tree_size(params) == count
+        for layer_norm in (False, True):
+            agent = make_agent(Config(algo=ALGO_OF_CRITIC[critic], num_members=k,
+                                      hidden_dims=(16, 8), actor_hidden_dims=(8,),
+                                      critic_layer_norm=layer_norm), 4, 2)
+            params = jax.eval_shape(agent.init, jax.random.PRNGKey(0)).critic_params
+            count = profiling.critic_param_formula(
+                critic, profiling.layer_dims(6, (16, 8)), k, layer_norm)
+            assert profiling.tree_size(params) == count, (critic, k, layer_norm)
     with pytest.raises(ValueError):
         profiling.critic_param_formula("dense", (4, 1), 1)
 
@@ -158,7 +182,8 @@ def test_the_figure_of_a_run_without_the_cost_sections_is_written(tmp_path):
 
 
 # ------------------------------------------------------------------ the program
-def run_program(tmp_path, sections: str, variants: str | None = None):
+def run_program(tmp_path, sections: str, variants: str | None = None,
+                extra: tuple[str, ...] = ()):
     """One tiny run of the real program (K = 1, 2x8 nets): its stdout and its JSON; the
     report, the JSON and the figure are written."""
     json_path, plot_path = tmp_path / "bench.json", tmp_path / "bench.png"
@@ -172,7 +197,7 @@ def run_program(tmp_path, sections: str, variants: str | None = None):
            "--seeds_chunk=2", "--hidden=8", "--batch_size=8", "--dataset_size=200",
            "--end_to_end_ks=1", "--end_to_end_chunk=2", "--end_to_end_chunks=1",
            f"--sections={sections}", f"--json={json_path}", f"--plot={plot_path}",
-           *([f"--variants={variants}"] if variants else [])]
+           *([f"--variants={variants}"] if variants else []), *extra]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True,
                           timeout=1800)  # catches a hang only (a loaded machine is slow)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -192,8 +217,11 @@ def run_program(tmp_path, sections: str, variants: str | None = None):
 
 def test_program_smoke(tmp_path):
     """The program end to end with one section and one MIMO variant (the ensemble, the
-    baseline, comes with it): report, JSON and figure."""
-    run_program(tmp_path, "throughput", variants="mimo-tile")
+    baseline, comes with it), LayerNorm critics: report, JSON and figure."""
+    stdout, results = run_program(tmp_path, "throughput", variants="mimo-tile",
+                                  extra=("--critic_layer_norm",))
+    assert results["settings"]["critic_layer_norm"] is True
+    assert "(LayerNorm critics)" in stdout
 
 
 @pytest.mark.slow  # about a minute of compiling: every variant of three sections

@@ -58,7 +58,8 @@ def variant_config(settings: Settings, critic: str, batching: str, k: int,
              else settings.batch_size)
     return Config(algo=ALGO_OF_CRITIC[critic], num_members=k, batching=batching, batch_size=batch,
                   hidden_dims=settings.hidden, actor_hidden_dims=settings.hidden,
-                  policy_freq=settings.policy_freq, **overrides)
+                  policy_freq=settings.policy_freq,
+                  **{"critic_layer_norm": settings.critic_layer_norm, **overrides})
 
 
 @functools.lru_cache(maxsize=None)

@@ -116,7 +116,8 @@ def write_plot(results: dict[str, Any], path: str) -> None:
     p, s = results["platform"], results["settings"]
     fig.suptitle(f"MIMO-Q cost on {p['backend']} / {p['device_kind']}, "
                  f"{p['threads_available']} threads, batch {s['batch_size']}, "
-                 f"{'x'.join(map(str, s['hidden']))} nets, load "
+                 f"{'x'.join(map(str, s['hidden']))} nets"
+                 f"{' (LayerNorm critics)' if s.get('critic_layer_norm') else ''}, load "
                  f"{(p.get('load_average_start') or [0])[0]:.1f}", fontsize=11)
     _cost_panels(axes[0], results)
     _seeds_panel(axes[1, 0], results.get("seeds"))

@@ -108,14 +108,15 @@ def layer_dims(in_dim: int, hidden_dims: Sequence[int], out_dim: int = 1) -> tup
     return (int(in_dim), *map(int, hidden_dims), int(out_dim))
 
 
-def critic_param_formula(kind: str, dims: Sequence[int], num_members: int) -> int:
+def critic_param_formula(kind: str, dims: Sequence[int], num_members: int,
+                         layer_norm: bool = False) -> int:
     """Closed-form parameter count of a critic with layer sizes ``dims``: the networks'
     own formulas (``mimo``: one shared ``W`` per layer plus per-member ``v, s, b``;
-    ``ensemble``: K dense nets)."""
+    ``ensemble``: K dense nets; ``layer_norm``: with its scales and offsets)."""
     if kind == "mimo":
-        return mimo_param_count(dims, num_members)
+        return mimo_param_count(dims, num_members, layer_norm)
     if kind == "ensemble":
-        return ensemble_param_count(dims, num_members)
+        return ensemble_param_count(dims, num_members, layer_norm)
     raise ValueError(f"unknown critic {kind!r}")
 
 

@@ -29,7 +29,8 @@ def _header(results: dict[str, Any]) -> list[str]:
     return [f"platform: {p['backend']} / {p['device_kind']} x{p['device_count']}, "
             f"{p['threads_available']} threads ({p['cpu_model']}), jax "
             f"{p['versions']['jax']}; load average {_fmt(start)} -> {_fmt(end)}",
-            f"shapes: batch {s['batch_size']}, nets {'x'.join(map(str, s['hidden']))}, obs "
+            f"shapes: batch {s['batch_size']}, nets {'x'.join(map(str, s['hidden']))}"
+            f"{' (LayerNorm critics)' if s.get('critic_layer_norm') else ''}, obs "
             f"{s['obs_dim']} / act {s['act_dim']}, {s['dataset_size']:,} dataset rows on "
             f"device; median [min, max] of {s['repeats']} repeats, interleaved"]
 

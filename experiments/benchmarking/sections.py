@@ -30,7 +30,7 @@ def memory_entry(path: TrainPath, compiled: Any, critic: str, settings: Settings
     """Critic parameter bytes against the closed form, and XLA's memory analysis."""
     params = jax.tree.map(lambda x: x[0], path.state.critic_params)
     dims = profiling.layer_dims(settings.obs_dim + settings.act_dim, settings.hidden)
-    formula = profiling.critic_param_formula(critic, dims, k)
+    formula = profiling.critic_param_formula(critic, dims, k, settings.critic_layer_norm)
     itemsize = jax.tree.leaves(params)[0].dtype.itemsize
     param_bytes = profiling.tree_bytes(params)
     return {"critic_param_count": profiling.tree_size(params),
@@ -131,7 +131,8 @@ def run_forward(settings: Settings, data: dict) -> list[dict[str, Any]]:
     for name, critic_kind, batching in settings.variant_rows():
         for k in settings.ks:
             config = variant_config(settings, critic_kind, batching, k)
-            critic, b = make_critic(critic_kind, settings.hidden, k), config.batch_size
+            critic = make_critic(critic_kind, settings.hidden, k, config.critic_layer_norm)
+            b = config.batch_size
             members = split_members if batching == "split" else tile_members
             obs, act = data["observations"][:b], data["actions"][:b]
             params = jax.jit(critic.init)(jax.random.PRNGKey(0), members(obs, k),

@@ -61,6 +61,11 @@ class Settings:
     dataset_size: int = 1_000_000
     quick: bool = False
     policy_freq: int = Config.policy_freq
+    # A LayerNorm after every hidden ReLU of every critic variant (MIMO and the ensemble
+    # alike, so the ratios stay like for like). Off: the architectures as the paper compares
+    # them. On: the critic MIMO-Q's default preset trains with, whose LayerNorms cost
+    # time of their own, so its figures are the rate a user's status line shows.
+    critic_layer_norm: bool = False
 
     def variant_rows(self) -> tuple[tuple[str, str, str], ...]:
         """``(name, critic, batching)`` of the measured variants, in ``VARIANTS`` order."""
