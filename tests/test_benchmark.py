@@ -68,9 +68,9 @@ def test_layer_norm_reaches_every_critic_variant():
         paths = jax.tree_util.tree_flatten_with_path(params)[0]
         return [p for p, _ in paths if "LayerNorm" in jax.tree_util.keystr(p)]
 
+    bare = dataclasses.replace(settings, critic_layer_norm=False)
     for name, critic, batching in settings.variant_rows():
         assert layer_norms(variant_config(settings, critic, batching, 2)), name
-        bare = dataclasses.replace(settings, critic_layer_norm=False)
         assert not layer_norms(variant_config(bare, critic, batching, 2)), name
 
 
