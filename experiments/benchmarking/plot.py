@@ -6,6 +6,8 @@ from typing import Any
 
 import numpy as np
 
+from experiments.benchmarking.settings import critic_note
+
 STYLES = {"mimo-tile": ("C0", "o", "MIMO tile"), "mimo-split": ("C2", "s", "MIMO split"),
           "ensemble": ("C3", "^", "naive ensemble")}
 
@@ -117,7 +119,7 @@ def write_plot(results: dict[str, Any], path: str) -> None:
     fig.suptitle(f"MIMO-Q cost on {p['backend']} / {p['device_kind']}, "
                  f"{p['threads_available']} threads, batch {s['batch_size']}, "
                  f"{'x'.join(map(str, s['hidden']))} nets"
-                 f"{' (LayerNorm critics)' if s.get('critic_layer_norm') else ''}, load "
+                 f"{critic_note(s)}, load "
                  f"{(p.get('load_average_start') or [0])[0]:.1f}", fontsize=11)
     _cost_panels(axes[0], results)
     _seeds_panel(axes[1, 0], results.get("seeds"))

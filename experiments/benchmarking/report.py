@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from experiments.benchmarking.seed_candidates import CANDIDATES
+from experiments.benchmarking.settings import critic_note
 
 
 def _fmt(value, spec=".2f", missing="-"):
@@ -30,7 +31,7 @@ def _header(results: dict[str, Any]) -> list[str]:
             f"{p['threads_available']} threads ({p['cpu_model']}), jax "
             f"{p['versions']['jax']}; load average {_fmt(start)} -> {_fmt(end)}",
             f"shapes: batch {s['batch_size']}, nets {'x'.join(map(str, s['hidden']))}"
-            f"{' (LayerNorm critics)' if s.get('critic_layer_norm') else ''}, obs "
+            f"{critic_note(s)}, obs "
             f"{s['obs_dim']} / act {s['act_dim']}, {s['dataset_size']:,} dataset rows on "
             f"device; median [min, max] of {s['repeats']} repeats, interleaved"]
 

@@ -72,6 +72,12 @@ class Settings:
         return tuple(v for v in VARIANTS if v[0] in self.variants)
 
 
+def critic_note(settings: Mapping[str, Any]) -> str:
+    """What a report's or figure's title adds about the critics of a run's settings (the
+    JSON dict of ``Settings``): nothing for the bare architectures."""
+    return " (LayerNorm critics)" if settings.get("critic_layer_norm") else ""
+
+
 def _whole_periods(steps: int, period: int) -> int:
     """``steps`` rounded up to whole actor periods, so every call does the same work."""
     return -(-int(steps) // period) * period
