@@ -99,7 +99,9 @@ def main(argv: list[str]) -> None:
             runs = [r for r in runs if r.set_name in FLAGS.sets]
         states = cq.states(runs, where)
         if FLAGS.list:
-            print(cq.list_markdown(states) if FLAGS.markdown else cq.list_text(states))
+            pace = cq.row_pace(states, where)
+            print(cq.list_markdown(states, pace) if FLAGS.markdown
+                  else cq.list_text(states, pace))
             return
         cq.check_data([x.run for x in states if x.state not in (cq.DONE, cq.FINISHED)],
                       where)
@@ -110,7 +112,8 @@ def main(argv: list[str]) -> None:
         outcome = cq.run_queue(runs, where, FLAGS.core, FLAGS.max_runs)
         print(f"trained {len(outcome.trained)}, published {len(outcome.published)}, "
               f"failed {len(outcome.failed)}")
-        print(cq.totals(cq.states(runs, where)))
+        after = cq.states(runs, where)
+        print(cq.totals(after, cq.row_pace(after, where)))
         if outcome.failed:
             raise UserError(f"failed: {', '.join(outcome.failed)}")
 

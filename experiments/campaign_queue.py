@@ -20,6 +20,7 @@ import shlex
 import shutil
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -387,23 +388,54 @@ def states(runs: list[Run], layout: Layout) -> list[RunState]:
 # --------------------------------------------------------------------------- listing
 
 
-def totals(all_states: list[RunState]) -> str:
+def row_pace(all_states: list[RunState], layout: Layout) -> dict[str, float]:
+    """Seconds of process wall time per gradient step of each row with a done run: the
+    median over its done runs, each read from its published training records (its first
+    lane: the process's own time, whatever lanes it held), evaluations included."""
+    paces: dict[str, list[float]] = {}
+    for x in all_states:
+        if x.state != DONE:
+            continue
+        train = records.read_jsonl(x.run.published(layout) / records.TRAIN_FILE, warn=False)
+        seconds = records.process_seconds(train, seed_index=0)
+        if seconds > 0:
+            paces.setdefault(x.run.row.name, []).append(seconds / x.run.row.steps)
+    return {name: statistics.median(p) for name, p in paces.items()}
+
+
+def time_left(all_states: list[RunState], pace: dict[str, float]) -> str:
+    """The process hours left at each row's measured pace, and the runs of rows with no
+    done run to time."""
+    hours = sum(x.steps_left * pace[x.run.row.name] for x in all_states
+                if x.run.row.name in pace) / 3600
+    untimed = [x for x in all_states if x.steps_left and x.run.row.name not in pace]
+    text = f"~{hours:,.1f} process-hours left at the pace of each row's done runs"
+    if untimed:
+        names = ", ".join(dict.fromkeys(x.run.row.name for x in untimed))
+        text += f", besides {len(untimed)} runs of rows with none done to time ({names})"
+    return text
+
+
+def totals(all_states: list[RunState], pace: dict[str, float] | None = None) -> str:
+    """The runs per state and the gradient steps left; with ``pace`` (``row_pace``) the
+    time left too."""
     counts = {s: sum(1 for x in all_states if x.state == s) for s in STATES}
     left = sum(x.steps_left for x in all_states)
     total = sum(x.run.row.steps for x in all_states)
-    return (f"{len(all_states)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items())
+    text = (f"{len(all_states)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items())
             + f"; {left:,} of {total:,} gradient steps left")
+    return text if pace is None else f"{text}; {time_left(all_states, pace)}"
 
 
-def list_text(all_states: list[RunState]) -> str:
-    """One line per run, then the totals."""
+def list_text(all_states: list[RunState], pace: dict[str, float] | None = None) -> str:
+    """One line per run, then the totals (with the time left, given ``pace``)."""
     lines = [f"{'row':<12} {'set':<17} {'seed':>4}  {'state':<9} note"]
     for x in all_states:
         note = x.note if x.state != RUNNING else f"{x.note}, at step {x.step:,}"
         seed = x.run.seed if x.run.seed is not None else "all"
         lines.append(f"{x.run.row.name:<12} {x.run.set_name:<17} {seed:>4}  "
                      f"{x.state:<9} {note}".rstrip())
-    return "\n".join(lines + [totals(all_states)])
+    return "\n".join(lines + [totals(all_states, pace)])
 
 
 def _cell(mine: list[RunState]) -> str:
@@ -415,8 +447,9 @@ def _cell(mine: list[RunState]) -> str:
     return ", ".join(f"s{x.run.seed if x.run.seed is not None else 'all'} {x.state}" for x in mine)
 
 
-def list_markdown(all_states: list[RunState]) -> str:
-    """Rows x sets, each cell its seeds' states; then the totals."""
+def list_markdown(all_states: list[RunState], pace: dict[str, float] | None = None) -> str:
+    """Rows x sets, each cell its seeds' states; then the totals (with the time left, given
+    ``pace``)."""
     sets = list(dict.fromkeys(x.run.set_name for x in all_states))
     rows = list(dict.fromkeys(x.run.row for x in all_states))
     lines = ["| row | flags | steps | " + " | ".join(sets) + " |",
@@ -427,7 +460,7 @@ def list_markdown(all_states: list[RunState]) -> str:
                  for s in sets]
         lines.append(f"| {row.name} | `{flags}` | {row.steps // 1000}k | "
                      + " | ".join(cells) + " |")
-    return "\n".join(lines + ["", totals(all_states)])
+    return "\n".join(lines + ["", totals(all_states, pace)])
 
 
 # ----------------------------------------------------------------------- publishing

@@ -26,7 +26,7 @@ import numpy as np
 from experiments.campaign_queue import ROW_BY_NAME, VERDICT_BARS, VERDICT_ROW
 from mimoq_jax.data.envs import DATASETS, ENVS, split_env_name
 from mimoq_jax.data.levels import DataLevel, data_own_score, run_data_level
-from mimoq_jax.records import Run, config_value, run_config
+from mimoq_jax.records import Run, config_value, process_seconds, run_config
 from mimoq_jax.stats import finite_mean_std
 
 # Paper Table 2, "OURS" (3M steps, 4 seeds, D4RL *-v2 data).
@@ -404,18 +404,9 @@ def health_text(run: Run, config: dict) -> str:
 
 
 def wall_hours(run: Run) -> float:
-    """Hours the run's processes took over its kept training records, every seed's summed:
-    ``wall_time`` counts from its process's start, so a resume (where it falls back) starts
-    a new stretch; time after a run's last checkpoint that a kill threw away is not counted."""
-    total, last = 0.0, {}
-    for rec in run.train:
-        seed, wall = rec.get("seed_index", 0), rec.get("wall_time")
-        if not isinstance(wall, (int, float)):
-            continue
-        if seed in last and wall < last[seed]:
-            total += last[seed]
-        last[seed] = wall
-    return (total + sum(last.values())) / 3600
+    """Hours the run's processes took over its kept training records, every seed's summed
+    (``records.process_seconds``)."""
+    return process_seconds(run.train) / 3600
 
 
 def campaign_set_table(runs: list[Run]) -> str:

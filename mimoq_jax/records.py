@@ -300,6 +300,23 @@ def group_by(records: Iterable[dict], key: str) -> dict[Any, list[dict]]:
     return out
 
 
+def process_seconds(train: Iterable[dict], seed_index: int | None = None) -> float:
+    """Seconds of process wall time over these training records: each lane's (``seed_index``)
+    stretches summed, then every lane's (``seed_index`` None) or that one lane's.
+    ``wall_time`` counts from its process's start, so where it falls back (a resume) a new
+    stretch begins; time after a run's last checkpoint that a kill threw away is not in the
+    records."""
+    total, last = 0.0, {}
+    for rec in train:
+        lane, wall = rec.get("seed_index", 0), rec.get("wall_time")
+        if not isinstance(wall, (int, float)) or seed_index not in (None, lane):
+            continue
+        if lane in last and wall < last[lane]:
+            total += last[lane]
+        last[lane] = wall
+    return total + sum(last.values())
+
+
 # ------------------------------------------------------------------ a run folder read back
 
 
