@@ -334,21 +334,31 @@ def _at(steps: np.ndarray, values: np.ndarray, step: int) -> float:
     return float(values[i]) if i >= 0 else math.nan
 
 
+def health_window(end: int, window: int = SCORE_WINDOW) -> int:
+    """How far back from ``end`` the health criteria look: the score's window, or the
+    run's second half where the run is shorter than two windows (a reduced budget: CQL
+    50k, PBRL 20k), whose window would otherwise start at its first records, where any
+    critic is still learning."""
+    return min(window, end // 2)
+
+
 def critic_health(run: Run, seed: int, q_max: float | None,
                   window: int = SCORE_WINDOW) -> list[str]:
     """The health criteria (DESIGN §6) one seed of ``run`` fails, from its training
-    records: ``0 < Q <= q_max`` at the end (``q_max`` = r_max / (1 - gamma), skipped when
-    unknown); ``|Q(end) / Q(end - window)| <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times
-    its window-start value at every record of the window, the end included (stricter than
-    DESIGN's end-to-start ratio: a fall and recovery inside it, or a fall at its end); the
-    critic loss not rising over the window (its mean over the window's last tenth at most
-    1.5x its mean over the first tenth); ``|Δ ln α| < 1`` over the window (where the
-    algorithm has an α). Empty: healthy; ``["no records"]`` when the run has no training
-    records for the seed."""
+    records, over ``health_window`` of its last record: ``0 < Q <= q_max`` at the end
+    (``q_max`` = r_max / (1 - gamma), skipped when unknown); ``|Q(end) / Q(end - window)|
+    <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times its window-start value at every record of
+    the window, the end included (stricter than DESIGN's end-to-start ratio: a fall and
+    recovery inside it, or a fall at its end); the critic loss not rising over the window
+    (its mean over the window's last tenth at most 1.5x its mean over the first tenth);
+    ``|Δ ln α| < 1`` over the window (where the algorithm has an α). Empty: healthy;
+    ``["no records"]`` when the run has no training records for the seed."""
     steps, q = _series(run.train, seed, "train/q_mean")
     if not steps.size:
         return ["no records"]
-    end, mid = int(steps[-1]), int(steps[-1]) - window
+    end = int(steps[-1])
+    window = health_window(end, window)
+    mid = end - window
     failing = []
     q_end, q_mid = float(q[-1]), _at(steps, q, mid)
     if not q_end > 0:
@@ -391,7 +401,8 @@ def _q_max(config: dict) -> float | None:
 
 
 def health_text(run: Run, config: dict) -> str:
-    """``ok`` when every seed is healthy, else each failing seed's criteria."""
+    """``ok`` when every seed is healthy, else each failing seed's criteria; the span
+    looked at is named where it is shorter than the score's window."""
     q_max = _q_max(config)
     if not any(r.get("train/q_mean") is not None for r in run.train):
         return "— (no critic)"
@@ -400,7 +411,9 @@ def health_text(run: Run, config: dict) -> str:
         failing = critic_health(run, int(seed), q_max)
         if failing:
             bad.append(f"s{int(seed)}: " + ", ".join(failing))
-    return "ok" if not bad else "; ".join(bad)
+    span = health_window(max(int(r["step"]) for r in run.train))
+    return ("ok" if not bad else "; ".join(bad)) + (
+        f" (last {span / 1000:g}k)" if span < SCORE_WINDOW else "")
 
 
 def wall_hours(run: Run) -> float:

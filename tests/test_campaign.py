@@ -407,7 +407,7 @@ def test_campaign_table_shows_data_parts_final_best_and_budgets(tmp_path, data_d
 
 def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data_dir) -> None:
     root, data = tmp_path / "results", data_dir / "hopper-mixed.hdf5"
-    steps = (10, 20, 30)
+    steps = (60_000, 80_000, 100_000)
     # per row: (seeds' constant scores, the critic's Q); td3_bc is one seed short.
     rows = {cq.VERDICT_ROW: ([60.0, 70.0, 80.0], 5.0), "bc": ([10.0, 20.0, 30.0], None),
             "td3_bc": ([40.0, 50.0], 5.0), "mimoq_k1": ([75.0, 75.0, 75.0], 5.0)}
@@ -438,9 +438,10 @@ def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data
 
 
 def _health(run, q: list[float], loss: list[float] | None = None,
-            alpha: list[float] | None = None, q_max: float | None = 500.0) -> list[str]:
-    """``critic_health`` of one seed whose records at 0, 5k, ..., 100k hold ``q``."""
-    steps = range(0, 100_001, 5_000)
+            alpha: list[float] | None = None, q_max: float | None = 500.0,
+            steps: range = range(0, 100_001, 5_000)) -> list[str]:
+    """``critic_health`` of one seed whose records at ``steps`` (0, 5k, ..., 100k) hold
+    ``q``."""
     loss = loss or [10.0] * len(steps)
     alpha = alpha or [0.1] * len(steps)
     train = [{"step": st, "seed_index": 0, "train/q_mean": v, "train/critic_loss": lo,
@@ -468,6 +469,17 @@ def test_critic_health_names_each_criterion_a_seed_fails(alpha_run) -> None:
     assert _health(run, flat, loss=[10.0] * 20 + [14.0]) == []
     assert _health(run, flat, alpha=[0.1] * 20 + [0.01]) == ["Δln α -2.3"]
     assert _health(run, flat, alpha=[0.1] * 20 + [0.2]) == []
+    # A reduced budget (50k): its second half is the window, not its first records, where
+    # Q rises as any critic learns (10 at the start to 50 by 25k).
+    rise = [10.0, 20.0, 30.0, 40.0, 45.0] + [50.0] * 6
+    assert _health(run, rise, steps=range(0, 50_001, 5_000)) == []
+    assert _health(run, rise[:-1] + [30.0], steps=range(0, 50_001, 5_000)) == [
+        "Q x0.6 at 50k"]
+    train = [{"step": st, "seed_index": seed, "train/q_mean": 50.0}
+             for st in range(500, 20_001, 500) for seed in run.seeds]
+    assert results.health_text(dataclasses.replace(run, train=train), {}) == "ok (last 10k)"
+    assert results.health_text(dataclasses.replace(
+        run, train=[{**r, "step": r["step"] * 5} for r in train]), {}) == "ok"
 
 
 def test_wall_hours_add_up_each_seeds_stretches_across_resumes(alpha_run) -> None:
