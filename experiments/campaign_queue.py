@@ -389,30 +389,36 @@ def states(runs: list[Run], layout: Layout) -> list[RunState]:
 
 
 def row_pace(all_states: list[RunState], layout: Layout) -> dict[str, float]:
-    """Seconds of process wall time per gradient step of each row with a done run: the
-    median over its done runs, each read from its published training records (its first
-    lane: the process's own time, whatever lanes it held), evaluations included."""
-    paces: dict[str, list[float]] = {}
+    """Seconds of process wall time per gradient step of each row: the median over its done
+    runs (their published training records) or, for a row with none done yet, over its
+    runs begun (running or partial: their folder's records so far); per run its first
+    lane's process time (the process's own, whatever lanes it held), evaluations included,
+    over the steps those records reach. A row with no records is absent."""
+    done: dict[str, list[float]] = {}
+    begun: dict[str, list[float]] = {}
     for x in all_states:
-        if x.state != DONE:
+        if x.state not in (DONE, RUNNING, PARTIAL):
             continue
-        train = records.read_jsonl(x.run.published(layout) / records.TRAIN_FILE, warn=False)
+        folder = x.run.published(layout) if x.state == DONE else x.run.folder(layout)
+        train = records.read_jsonl(folder / records.TRAIN_FILE, warn=False)
         seconds = records.process_seconds(train, seed_index=0)
-        if seconds > 0:
-            paces.setdefault(x.run.row.name, []).append(seconds / x.run.row.steps)
-    return {name: statistics.median(p) for name, p in paces.items()}
+        steps = max((int(r["step"]) for r in train if r.get("seed_index", 0) == 0), default=0)
+        if seconds > 0 and steps > 0:
+            (done if x.state == DONE else begun).setdefault(x.run.row.name, []).append(
+                seconds / steps)
+    return {name: statistics.median(p) for name, p in {**begun, **done}.items()}
 
 
 def time_left(all_states: list[RunState], pace: dict[str, float]) -> str:
-    """The process hours left at each row's measured pace, and the runs of rows with no
-    done run to time."""
+    """The process hours left at each row's measured pace, and the runs of rows with
+    nothing to time yet."""
     hours = sum(x.steps_left * pace[x.run.row.name] for x in all_states
                 if x.run.row.name in pace) / 3600
     untimed = [x for x in all_states if x.steps_left and x.run.row.name not in pace]
-    text = f"~{hours:,.1f} process-hours left at the pace of each row's done runs"
+    text = f"~{hours:,.1f} process-hours left at the pace each row's runs went"
     if untimed:
         names = ", ".join(dict.fromkeys(x.run.row.name for x in untimed))
-        text += f", besides {len(untimed)} runs of rows with none done to time ({names})"
+        text += f", besides {len(untimed)} runs of rows not begun ({names})"
     return text
 
 

@@ -197,33 +197,49 @@ def test_states_and_list(layout, data_dir) -> None:
 
 
 def test_time_left_at_each_rows_measured_pace(layout, data_dir) -> None:
-    runs = {r.key: r for r in cq.queue(cq.select_rows(["cql", "pbrl"]))}
+    runs = {r.key: r for r in cq.queue(cq.select_rows(["cql", "pbrl", "sac_n"]))}
+
+    def train_file(path: Path, stretches: tuple[float, ...], last_step: int) -> None:
+        """Records at half and all of ``last_step`` per stretch (a resume restarts the
+        clock), for two lanes of one process: the second must not count twice."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "w") as f:
+            for wall in stretches:
+                for part in (0.5, 1.0):
+                    for lane in (0, 1):
+                        f.write(json.dumps({"step": int(last_step * part),
+                                            "wall_time": wall * part + lane,
+                                            "seed_index": lane}) + "\n")
+
     # Three done CQL runs of 50k steps took 2,000 s (a resume: 1,500 then 500), 3,000 and
-    # 4,000 s of process time: a median of 0.06 s per step. A second lane's clock (the
-    # same process) must not count twice.
+    # 4,000 s of process time: a median of 0.06 s per step.
     for key, stretches in (("cql/hopper-mixed/seed0", (1500.0, 500.0)),
                            ("cql/walker2d-mixed/seed0", (3000.0,)),
                            ("cql/hopper-mixed/seed1", (4000.0,))):
         run = runs[key]
         write_fake_run(run.folder(layout), data_dir / f"{run.set_name}.hdf5", {10: 1.0})
         cq.publish(run, layout)
-        with open(run.published(layout) / records.TRAIN_FILE, "w") as f:
-            for wall in stretches:
-                for part in (0.5, 1.0):
-                    for lane in (0, 1):
-                        f.write(json.dumps({"step": 10, "wall_time": wall * part + lane,
-                                            "seed_index": lane}) + "\n")
-    ckpt = runs["cql/walker2d-mixed/seed1"].folder(layout) / records.CHECKPOINT_DIR
-    ckpt.mkdir(parents=True)
-    (ckpt / "ckpt_0000020000.npz").write_bytes(b"x")
+        train_file(run.published(layout) / records.TRAIN_FILE, stretches, 50_000)
+    # A begun CQL run does not move a row that has done runs; PBRL has only a begun one:
+    # 1,000 s for its first 10k steps, 0.1 s per step. SAC-N has nothing to time.
+    for key, seconds in (("cql/walker2d-mixed/seed1", 100.0), ("pbrl/hopper-mixed/seed0",
+                                                               1000.0)):
+        folder = runs[key].folder(layout)
+        ckpt = folder / records.CHECKPOINT_DIR
+        ckpt.mkdir(parents=True)
+        step = 20_000 if key.startswith("cql") else 10_000
+        (ckpt / f"ckpt_{step:010d}.npz").write_bytes(b"x")
+        train_file(folder / records.TRAIN_FILE, (seconds,), step)
     got = cq.states(list(runs.values()), layout)
     pace = cq.row_pace(got, layout)
-    assert pace == {"cql": pytest.approx(0.06)}
-    # Left: 30k (from the checkpoint) + 2 x 50k CQL steps at 0.06 s = 7,800 s; PBRL untimed.
+    assert pace == {"cql": pytest.approx(0.06), "pbrl": pytest.approx(0.1)}
+    # Left: CQL 30k (from its checkpoint) + 2 x 50k at 0.06 s = 7,800 s; PBRL 10k (from
+    # its checkpoint) + 5 x 20k at 0.1 s = 11,000 s; 5.2 h in all.
     assert cq.totals(got, pace).endswith(
-        "; ~2.2 process-hours left at the pace of each row's done runs, besides 6 runs of "
-        "rows with none done to time (pbrl)")
+        "; ~5.2 process-hours left at the pace each row's runs went, besides 8 runs of rows "
+        "not begun (sac_n)")
     assert "process-hours" not in cq.totals(got)
+
 
 @pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="needs Linux /proc")
 def test_runs_started_elsewhere_count_as_running(layout, tmp_path: Path) -> None:
