@@ -411,9 +411,10 @@ def health_text(run: Run, config: dict) -> str:
         failing = critic_health(run, int(seed), q_max)
         if failing:
             bad.append(f"s{int(seed)}: " + ", ".join(failing))
-    span = health_window(max(int(r["step"]) for r in run.train))
-    return ("ok" if not bad else "; ".join(bad)) + (
-        f" (last {span / 1000:g}k)" if span < SCORE_WINDOW else "")
+    text = "ok" if not bad else "; ".join(bad)
+    window = health_window(max(int(r["step"]) for r in run.train))
+    span = f"last {window / 1000:g}k"  # unless a failing criterion's text says it already
+    return f"{text} ({span})" if window < SCORE_WINDOW and span not in text else text
 
 
 def wall_hours(run: Run) -> float:

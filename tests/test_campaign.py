@@ -494,6 +494,14 @@ def test_critic_health_names_each_criterion_a_seed_fails(alpha_run) -> None:
     train = [{"step": st, "seed_index": seed, "train/q_mean": 50.0}
              for st in range(500, 20_001, 500) for seed in run.seeds]
     assert results.health_text(dataclasses.replace(run, train=train), {}) == "ok (last 10k)"
+    falls = [{**r, "train/q_mean": 20.0} if r["step"] == 20_000 and r["seed_index"] == 1
+             else r for r in train]
+    assert results.health_text(dataclasses.replace(run, train=falls), {}) == (
+        "s1: Q x0.4 at 20k (last 10k)")
+    rises = [{**r, "train/q_mean": 90.0} if r["step"] == 20_000 and r["seed_index"] == 1
+             else r for r in train]
+    assert results.health_text(dataclasses.replace(run, train=rises), {}) == (
+        "s1: Q x1.8 over the last 10k")  # the window named once
     assert results.health_text(dataclasses.replace(
         run, train=[{**r, "step": r["step"] * 5} for r in train]), {}) == "ok"
 
