@@ -309,7 +309,8 @@ def process_seconds(train: Iterable[dict], seed_index: int | None = None) -> flo
     total, last = 0.0, {}
     for rec in train:
         lane, wall = rec.get("seed_index", 0), rec.get("wall_time")
-        if not isinstance(wall, (int, float)) or seed_index not in (None, lane):
+        if not isinstance(wall, (int, float)) or (seed_index is not None
+                                                  and lane != seed_index):
             continue
         if lane in last and wall < last[lane]:
             total += last[lane]
