@@ -195,7 +195,6 @@ def test_states_and_list(layout, data_dir) -> None:
     assert cq.run_state(busy, layout, {}).state == "todo"
 
 
-
 def test_time_left_at_each_rows_measured_pace(layout, data_dir) -> None:
     runs = {r.key: r for r in cq.queue(cq.select_rows(["cql", "pbrl", "sac_n"]))}
 
