@@ -16,7 +16,10 @@ one run per row and set, seeds ``i``. Writes into ``--out`` (default: the first 
   and ``--env``), one line per row, the data's own level dashed (a mixed set's best
   part's);
 * ``training_curves.png``: critic loss, Q, alpha and the Q spread across heads against
-  steps, from the training records;
+  steps, from the training records (campaign runs: one line of panels per set); a
+  symmetric-log axis where one curve spans orders of magnitude more than the rest;
+* ``scores.png`` (campaign runs only): the table's scores drawn, per set each row's
+  seeds (their last-50k means) and mean ± std, best first, beside the data's level;
 * ``results.md``: Table-2-style results with algorithms side by side (campaign runs: per
   set, beside the data's own level), then every run with its diverged seeds and
   diagnostics (``experiments.results``).
@@ -37,8 +40,8 @@ from absl import app, flags
 
 from experiments.cli import (check_output_file, parse_flags_one_line, quiet_library_logs,
                              run_reporting)
-from experiments.results import (mean_std_over_seeds, merge_seed_folders, order_key, paper,
-                                 results_markdown)
+from experiments.results import (campaign_sets, mean_std_over_seeds, merge_seed_folders,
+                                 order_key, paper, results_markdown, window_scores)
 from mimoq_jax import records
 from mimoq_jax.data.levels import run_data_level
 from mimoq_jax.errors import UserError
@@ -87,10 +90,15 @@ def curve_colours(runs: list[Run], short: dict[int, str]) -> dict[str, tuple]:
     return {name: cmap(i % cmap.N) for i, name in enumerate(names)}
 
 
-def _figure(panels: int):
+def _pyplot():
     import matplotlib
     matplotlib.use("Agg")  # files only, no display
     import matplotlib.pyplot as plt
+    return plt
+
+
+def _figure(panels: int):
+    plt = _pyplot()
     ncols = min(3, panels)
     fig, axes = plt.subplots(math.ceil(panels / ncols), ncols, squeeze=False,
                              figsize=(5.2 * ncols, 4.6 * math.ceil(panels / ncols)),
@@ -188,23 +196,134 @@ def training_series(run: Run, key: str) -> tuple[np.ndarray, np.ndarray]:
     return steps, values
 
 
+def wide_scale(ax, values: np.ndarray) -> None:
+    """A symmetric-log y axis where one curve spans orders of magnitude more than the
+    rest (a runaway critic's Q at 1e7 beside healthy ones at 100), which a linear axis
+    would flatten into one line; linear otherwise."""
+    finite = np.abs(values[np.isfinite(values)])
+    typical = float(np.median(finite)) if finite.size else 0.0
+    if typical > 0 and finite.max() / typical > 100:
+        ax.set_yscale("symlog", linthresh=typical)
+
+
+def _training_panel(ax, runs: list[Run], key: str, colour_of, label_of) -> None:
+    drawn = []
+    for run in runs:
+        steps, values = training_series(run, key)
+        if np.isfinite(values).any():
+            _band(ax, steps, values, colour_of(run), label_of(run))
+            drawn.append(values.ravel())
+    wide_scale(ax, np.concatenate(drawn) if drawn else np.array([]))
+    ax.set(xlabel="gradient steps")
+    ax.grid(alpha=0.3)
+
+
 def plot_training_curves(runs: list[Run], path: Path) -> bool:
-    """Training records against steps, one panel per ``TRAINING_PANELS`` key; False (and
-    nothing written) when no run has training records."""
+    """Training records against steps, one panel per ``TRAINING_PANELS`` key (campaign
+    runs: one line of such panels per set, a row's colour as in the learning curves);
+    False (and nothing written) when no run has training records."""
     runs = [r for r in runs if r.train]
     if not runs:
         return False
-    plt, fig, axes = _figure(len(TRAINING_PANELS))
     short = short_labels(runs)
+    if all(r.set_name for r in runs):
+        return _campaign_training_curves(runs, path, short)
+    plt, fig, axes = _figure(len(TRAINING_PANELS))
+    index = {id(r): i for i, r in enumerate(runs)}
     for ax, (key, title) in zip(axes.flat, TRAINING_PANELS):
-        for i, run in enumerate(runs):
-            steps, values = training_series(run, key)
-            _band(ax, steps, values, plt.cm.tab10(i % 10), f"{short[id(run)]} {run.env_name}")
-        ax.set(title=title, xlabel="gradient steps")
-        ax.grid(alpha=0.3)
+        _training_panel(ax, runs, key, lambda r: plt.cm.tab10(index[id(r)] % 10),
+                        lambda r: f"{short[id(r)]} {r.env_name}")
+        ax.set(title=title)
     list(axes.flat)[0].legend(fontsize=7, loc="best")
     for ax in list(axes.flat)[len(TRAINING_PANELS):]:
         ax.set_visible(False)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return True
+
+
+def _campaign_training_curves(runs: list[Run], path: Path, short: dict[int, str]) -> bool:
+    plt = _pyplot()
+    sets = campaign_sets(runs)
+    colours = curve_colours(runs, short)
+    cols = len(TRAINING_PANELS)
+    fig, axes = plt.subplots(len(sets), cols, squeeze=False, layout="constrained",
+                             figsize=(4.2 * cols + 1.6, 3.2 * len(sets)))
+    for line, (set_name, mine) in zip(axes, sets.items()):
+        mine = sorted(mine, key=lambda r: r.row or "")
+        for ax, (key, title) in zip(line, TRAINING_PANELS):
+            _training_panel(ax, mine, key, lambda r: colours[curve_label(r, short)],
+                            lambda r: f"{curve_label(r, short)} (n={r.seeds.size})")
+            ax.set_title(f"{set_name}: {title}", fontsize=9)
+        # The fullest panel's names: a row without one key (TD3-BC has no alpha) is listed.
+        handles, labels = max((ax.get_legend_handles_labels() for ax in line),
+                              key=lambda hl: len(hl[0]))
+        if handles:
+            line[-1].legend(handles, labels, fontsize=7, loc="upper left",
+                            bbox_to_anchor=(1.02, 1.0), frameon=False)
+    fig.suptitle("training records, mean ± std over seeds (a symmetric-log axis where one "
+                 "curve spans orders of magnitude more than the rest)", fontsize=10)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return True
+
+
+def score_lines(runs: list[Run], short: dict[int, str]) -> list[tuple[str, str, np.ndarray]]:
+    """One set's rows for the score figure, best mean first (rows with no score last):
+    ``(tick label, curve name, per-seed last-50k means (S,))``. The tick names the seeds
+    and, for a run shorter than the set's longest, the steps it reached."""
+    most = max(r.last_step for r in runs)
+    lines = []
+    for run in runs:
+        name = curve_label(run, short)
+        step = run.last_step
+        reached = f"{step // 1000}k" if step % 1000 == 0 else f"{step:,}"
+        reduced = f" ({reached} steps)" if step < most else ""
+        lines.append((f"{name}{reduced} n={run.seeds.size}", name, window_scores(run)))
+    return sorted(lines, key=lambda line: (-np.nanmean(line[2]) if np.isfinite(line[2]).any()
+                                           else math.inf, line[1]))
+
+
+def plot_campaign_scores(runs: list[Run], path: Path) -> bool:
+    """The campaign table drawn: one panel per set, one line per row, best score first:
+    each seed's last-50k mean (``window_scores``) as a dot, the mean over seeds
+    with its std as a bar, the data's line to beat dashed. A row run at a reduced budget
+    says so in its name. False (nothing written) when no run is a campaign run."""
+    runs = [r for r in runs if r.set_name]
+    if not runs:
+        return False
+    plt = _pyplot()
+    sets = campaign_sets(runs)
+    short = short_labels(runs)
+    colours = curve_colours(runs, short)
+    own = data_references(runs)
+    height = max(len(mine) for mine in sets.values())
+    ncols = min(3, len(sets))
+    nrows = math.ceil(len(sets) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, squeeze=False, layout="constrained",
+                             figsize=(5.0 * ncols, (0.32 * height + 1.3) * nrows))
+    for ax, mine in zip(axes.flat, sets.values()):
+        lines = score_lines(mine, short)
+        for y, (tick, name, per_seed) in enumerate(lines):
+            finite = per_seed[np.isfinite(per_seed)]
+            ax.scatter(finite, np.full(finite.size, y), s=14, color=colours[name], zorder=3)
+            if finite.size:
+                ax.errorbar(finite.mean(), y, xerr=finite.std(), fmt="|", ms=14, mew=2.5,
+                            color=colours[name], capsize=3, zorder=2)
+        ax.set_yticks(range(len(lines)), [tick for tick, _, _ in lines], fontsize=8)
+        ax.set_ylim(len(lines) - 0.5, -0.5)
+        key = panel_of(mine[0])
+        if key in own:
+            ax.axvline(own[key][1], color="0.35", ls="--", lw=1.0,
+                       label=f"{own[key][0]} {own[key][1]:.1f}")
+            ax.legend(fontsize=7, loc="lower right")
+        ax.set(title=panel_title(mine[0]), xlabel="normalised score, last-50k mean")
+        ax.title.set_fontsize(9)
+        ax.grid(alpha=0.3, axis="x")
+    for ax in list(axes.flat)[len(sets):]:
+        ax.set_visible(False)
+    fig.suptitle("score per row: dots = seeds (each its last-50k mean), bar = mean ± std "
+                 "over seeds", fontsize=10)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return True
@@ -249,6 +368,8 @@ def main(argv: list[str]) -> None:
         wrote = [out / "learning_curves.png"]
         if plot_training_curves(runs, out / "training_curves.png"):
             wrote.append(out / "training_curves.png")
+        if plot_campaign_scores(runs, out / "scores.png"):
+            wrote.append(out / "scores.png")
         markdown = results_markdown(runs, FLAGS.env_table)
         (out / "results.md").write_text(markdown)
         print(markdown)

@@ -531,9 +531,61 @@ def test_campaign_curves_and_corrupt_line_warning(tmp_path, data_dir) -> None:
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert f"warning: {bad}:3: skipped a corrupt record" in proc.stderr
-    assert (out / "learning_curves.png").stat().st_size > 10_000
+    for png in ("learning_curves.png", "training_curves.png", "scores.png"):
+        assert (out / png).stat().st_size > 10_000
     md = (out / "results.md").read_text()
     assert "| beta | cql | **9.5 ± 0.5** | 13.0 ± 2.0 | 2/2 |" in md
+
+
+def test_score_figure_draws_the_tables_per_seed_scores_best_first(tmp_path, data_dir) -> None:
+    root = tmp_path / "results"
+    fake_results(root, data_dir / "hopper-mixed.hdf5")
+    write_fake_run(root / "gamma" / "hopper-mixed" / "seed0", data_dir / "hopper-mixed.hdf5",
+                   {10: 60.0, 20: 70.0, 30: 80.0})
+    runs = campaign_runs(root)
+    lines = plot.score_lines(runs, plot.short_labels(runs))
+    # gamma 70.0 > alpha 34.0 (seeds 26.7, 34.7, 40.7) > beta 9.5, which stopped at 20.
+    assert [(tick, name) for tick, name, _ in lines] == [
+        ("gamma n=1", "gamma"), ("alpha n=3", "alpha"), ("beta (20 steps) n=2", "beta")]
+    np.testing.assert_allclose(lines[1][2], [80 / 3, 104 / 3, 122 / 3])
+    assert np.mean(lines[1][2]) == pytest.approx(34.0) and np.mean(lines[2][2]) == 9.5
+    assert plot.plot_campaign_scores(runs, tmp_path / "scores.png")
+    assert not plot.plot_campaign_scores([dataclasses.replace(r, set_name=None) for r in runs],
+                                         tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()
+
+
+def test_campaign_training_curves_one_line_of_panels_per_set(tmp_path, data_dir,
+                                                             monkeypatch) -> None:
+    """Each set its own line of panels, every row in the learning curves' colour; one
+    runaway critic puts its panel on a symmetric-log axis and leaves the others linear."""
+    root = tmp_path / "results"
+    for set_name in ("hopper-mixed", "walker2d-mixed"):
+        for row, q in (("alpha", 50.0), ("beta", 60.0)):
+            write_fake_run(root / row / set_name / "seed0", data_dir / f"{set_name}.hdf5",
+                           {10: 1.0, 20: 2.0}, q=q)
+    write_fake_run(root / "gamma" / "walker2d-mixed" / "seed0", data_dir / "walker2d-mixed.hdf5",
+                   {10: 1.0, 20: 2.0}, q=4e6)
+    runs = campaign_runs(root)
+    short = plot.short_labels(runs)
+    colours = plot.curve_colours(runs, short)
+    drawn, scales = [], []
+    monkeypatch.setattr(plot, "_band", lambda ax, x, v, colour, label: drawn.append(
+        (id(ax), label.split(" ")[0], colour)))
+    real_scale = plot.wide_scale
+    monkeypatch.setattr(plot, "wide_scale", lambda ax, values: (
+        real_scale(ax, values), scales.append(ax.get_yscale())))
+    assert plot.plot_training_curves(runs, tmp_path / "training.png")
+    assert all(colour == colours[name] for _, name, colour in drawn)
+    # Two sets x 4 panels; the records hold critic loss and Q only, so two panels per set
+    # draw: alpha and beta on hopper-mixed, gamma too on walker2d-mixed.
+    per_panel = {}
+    for panel, name, _ in drawn:
+        per_panel.setdefault(panel, []).append(name)
+    assert len(scales) == 2 * len(plot.TRAINING_PANELS)
+    assert sorted(per_panel.values()) == [["alpha", "beta"]] * 2 + [["alpha", "beta", "gamma"]] * 2
+    # Q: linear on hopper-mixed (50, 60), symlog on walker2d-mixed (4e6 beside them).
+    assert scales[1] == "linear" and scales[len(plot.TRAINING_PANELS) + 1] == "symlog"
 
 
 def test_vmapped_and_table2_layouts_hold_all_seeds_in_one_unpinned_process() -> None:
