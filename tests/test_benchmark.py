@@ -27,11 +27,11 @@ from experiments.benchmarking.fixtures import (ALGO_OF_CRITIC, build_agent, fres
 from experiments.benchmarking.report import format_report, to_jsonable
 from experiments.benchmarking.seed_candidates import lax_map_chunk
 from experiments.benchmarking.sections import argmin_speedup_bound
-from experiments.benchmarking.table3 import paper_ratios
+from experiments.benchmarking.table3 import paper_config, paper_ratios
 from experiments.benchmarking.targets import evaluate_targets
 from mimoq_jax import seeds as seeds_lib
 from mimoq_jax.algorithms import make_agent
-from mimoq_jax.config import Config
+from mimoq_jax.config import Config, preset_for
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -111,6 +111,22 @@ def test_argmin_bound_and_paper_ratios():
     assert ratios["cql"]["time"] == pytest.approx(1.82, abs=0.005)  # 32.4 / 17.8
     assert ratios["pbrl"]["time"] == pytest.approx(103.0 / 17.8)
     assert ratios["pbrl"]["memory"] == pytest.approx(1.8 / 0.97)
+
+
+def test_table3_times_every_algorithm_at_its_published_settings():
+    """MIMO-Q's row is the paper's method, not the default preset (whose LayerNorm and
+    data term are not in the paper), and the benchmark's sizes override a preset's."""
+    settings = resolve({"hidden": (64, 64), "batch_size": 32})
+    mimoq = paper_config("mimoq", "hopper", settings)
+    paper = preset_for("mimoq", "medium", "hopper", preset="paper")
+    assert not mimoq.critic_layer_norm and mimoq.bc_term == "likelihood"
+    assert mimoq.entropy_bonus and not mimoq.beta_q_scaled
+    assert all(getattr(mimoq, k) == v for k, v in paper.items()
+               if k not in ("batch_size", "hidden_dims", "actor_hidden_dims"))
+    assert (mimoq.hidden_dims, mimoq.actor_hidden_dims, mimoq.batch_size) == ((64, 64),
+                                                                             (64, 64), 32)
+    cql = paper_config("cql", "hopper", settings)
+    assert cql.cql_alpha == preset_for("cql", "medium", "hopper")["cql_alpha"]
 
 
 def test_to_jsonable():

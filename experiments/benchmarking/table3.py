@@ -10,7 +10,7 @@ from experiments.benchmarking.fixtures import (TrainPath, build_agent, synthetic
                                                with_episodes)
 from experiments.benchmarking.settings import Settings
 from experiments.benchmarking.timing import log, measure, ms_summary
-from mimoq_jax.config import ALGORITHMS, Config, preset_for
+from mimoq_jax.config import ALGORITHMS, PAPER_PRESET, Config, preset_for
 from mimoq_jax.data.replay import agent_batch_keys
 
 # Observation / action sizes of the two environments Table 3 is redrawn for.
@@ -29,9 +29,11 @@ def available_algorithms() -> tuple[str, ...]:
 
 
 def paper_config(algo: str, env: str, settings: Settings) -> Config:
-    """``algo`` at its published settings on ``<env>-medium`` (the presets), at the
-    benchmark's batch size and network widths."""
-    preset = preset_for(algo, PAPER_DATASET, env)
+    """``algo`` at its published settings on ``<env>-medium`` (the ``paper`` presets), at
+    the benchmark's batch size and network widths. MIMO-Q too: the paper's Table 3 times
+    its own method, and the default's LayerNorm would change the base every ratio is over
+    (what the LayerNorm costs is the ``--critic_layer_norm`` benchmark's)."""
+    preset = preset_for(algo, PAPER_DATASET, env, preset=PAPER_PRESET)
     # The benchmark's sizes win over a preset's own (TD3-BC's and IQL's 2 x 256, batch 256).
     return Config(algo=algo, **{**preset, "batch_size": settings.batch_size,
                                 "hidden_dims": settings.hidden,
