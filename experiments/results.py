@@ -535,6 +535,55 @@ def campaign_verdict(sets: OrderedDict[str, list[Run]], facts: dict[str, _SetFac
                       "| --- | ---: | --- |" + " --- |" * len(VERDICT_BARS), *lines])
 
 
+# A head-to-head gap counts as a win or a loss only beyond both margins: twice the standard
+# error of the difference of the two rows' means (sample std, ddof 1, over each row's
+# seeds), and one normalised point, below which a gap means nothing on these scores.
+GAP_SE = 2.0
+GAP_FLOOR = 1.0
+
+
+def head_to_head_cell(mine: np.ndarray, other: np.ndarray, need: int,
+                      other_need: int) -> str:
+    """``mine`` against ``other`` (each row's per-seed last-50k means, ``(S,)``): the gap of
+    their means, ``± margin`` (``GAP_SE`` standard errors of it) and ``wins``, ``ties`` or
+    ``loses``; ``pending`` while either row has fewer seeds with a score than the queue
+    gives it (``need``, ``other_need``)."""
+    a, b = (np.asarray(v, float) for v in (mine, other))
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    if not (a.size and b.size):
+        return "no score (every seed of one side diverged)"
+    gap = float(a.mean() - b.mean())
+    if a.size < need or b.size < other_need:
+        short = (f"{a.size} of {need} seeds" if a.size < need
+                 else f"its {b.size} of {other_need} seeds")
+        return f"{gap:+.1f}: pending ({short})"
+    se = math.sqrt(sum(float(np.var(v, ddof=1)) / v.size if v.size > 1 else 0.0
+                       for v in (a, b)))
+    margin = max(GAP_SE * se, GAP_FLOOR)
+    state = "wins" if gap > margin else "loses" if gap < -margin else "ties"
+    return f"{gap:+.1f} ± {GAP_SE * se:.1f}: {state}"
+
+
+def campaign_head_to_head(sets: OrderedDict[str, list[Run]]) -> str:
+    """The recommended row (``VERDICT_ROW``) against every other row, one line per row,
+    one column per set where it has runs; empty when it has none."""
+    cols = [name for name, runs in sets.items() if any(r.row == VERDICT_ROW for r in runs)]
+    others = sorted({r.row or "?" for name in cols for r in sets[name]} - {VERDICT_ROW})
+    if not cols or not others:
+        return ""
+    lines = ["| row | " + " | ".join(cols) + " |", "| --- |" + " ---: |" * len(cols)]
+    for row in others:
+        cells = []
+        for name in cols:
+            by_row = {r.row: r for r in sets[name]}
+            mine, other = by_row[VERDICT_ROW], by_row.get(row)
+            cells.append("" if other is None else head_to_head_cell(
+                window_scores(mine), window_scores(other),
+                _seeds_needed(VERDICT_ROW, name, mine), _seeds_needed(row, name, other)))
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def campaign_markdown(runs: list[Run]) -> list[str]:
     """The campaign's section of ``results.md``: an overview, then one section per set."""
     sets = campaign_sets(runs)
@@ -561,6 +610,15 @@ def campaign_markdown(runs: list[Run]) -> list[str]:
                 "have every seed the queue gives them (three on a mixed set, two "
                 "elsewhere; `seeds`: this row's), *pending* until then; the critic's "
                 "health must hold for every seed.", "", verdict, ""]
+    head_to_head = campaign_head_to_head(sets)
+    if head_to_head:
+        out += [f"### The recommended setting (`{VERDICT_ROW}`) against every row", "",
+                f"Per set, `{VERDICT_ROW}`'s score minus the row's (the last-50k means "
+                f"above), ± {GAP_SE:g} standard errors of that gap (sample std over each "
+                "row's seeds): *wins* or *loses* beyond that margin and beyond "
+                f"{GAP_FLOOR:g} point, *ties* within; *pending* until both rows have every "
+                "seed the queue gives them. A row of a reduced budget (its set's table "
+                "says so) is compared at that budget.", "", head_to_head, ""]
     for name, mine in sets.items():
         f = facts[name]
         out += [f"### {name}: `{f.file}`, `--env={f.env}`, evaluated in {f.gym_id}", "",

@@ -452,6 +452,35 @@ def test_verdict_judges_the_recommended_row_once_every_seed_is_in(tmp_path, data
     assert "against its bars" not in md
 
 
+def test_head_to_head_names_wins_ties_and_losses_beyond_two_standard_errors(
+        tmp_path, data_dir) -> None:
+    root, data = tmp_path / "results", data_dir / "hopper-mixed.hdf5"
+    steps = (60_000, 80_000, 100_000)
+    rows = {cq.VERDICT_ROW: [60.0, 70.0, 80.0], "bc": [10.0, 20.0, 30.0],
+            "td3_bc": [40.0, 50.0], "mimoq_k1": [75.0, 75.0, 75.0], "iql": [90.0, 90.0, 90.0]}
+    for row, scores in rows.items():
+        for i, score in enumerate(scores):
+            write_fake_run(root / row / "hopper-mixed" / f"seed{i}", data,
+                           dict.fromkeys(steps, score), q=5.0)
+    md = results.results_markdown(campaign_runs(root), env_table=False)
+    # the gap's standard error: sqrt(10^2/3 + 10^2/3) = 8.16 against bc; sqrt(10^2/3) = 5.77
+    # against a row whose seeds agree
+    assert "| row | hopper-mixed |" in md
+    assert "| bc | +50.0 ± 16.3: wins |" in md
+    assert "| iql | -20.0 ± 11.5: loses |" in md
+    assert "| mimoq_k1 | -5.0 ± 11.5: ties |" in md
+    assert "| td3_bc | +25.0: pending (its 2 of 3 seeds) |" in md
+    # a gap beyond two standard errors but under one point is a tie
+    assert results.head_to_head_cell(np.array([16.1, 16.1]), np.array([15.9, 15.9]),
+                                     2, 2) == "+0.2 ± 0.0: ties"
+    assert results.head_to_head_cell(np.array([70.0, np.nan]), np.array([20.0] * 3),
+                                     3, 3) == "+50.0: pending (1 of 3 seeds)"
+    assert results.head_to_head_cell(np.array([np.nan]), np.array([20.0]), 1, 1) == (
+        "no score (every seed of one side diverged)")
+    shutil.rmtree(root / cq.VERDICT_ROW)
+    assert "against every row" not in results.results_markdown(campaign_runs(root), False)
+
+
 def _health(run, q: list[float], loss: list[float] | None = None,
             alpha: list[float] | None = None, q_max: float | None = 500.0,
             steps: range = range(0, 100_001, 5_000)) -> list[str]:
