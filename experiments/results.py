@@ -345,8 +345,8 @@ def health_window(end: int, window: int = SCORE_WINDOW) -> int:
 def critic_health(run: Run, seed: int, q_max: float | None,
                   window: int = SCORE_WINDOW) -> list[str]:
     """The health criteria (DESIGN §6) one seed of ``run`` fails, from its training
-    records, over ``health_window`` of its last record: ``0 < Q <= q_max`` at the end
-    (``q_max`` = r_max / (1 - gamma), skipped when unknown); ``|Q(end) / Q(end - window)|
+    records, over ``health_window`` of its last record: ``0 < Q <= q_max`` at every record
+    of the window (``q_max`` = r_max / (1 - gamma), skipped when unknown); ``|Q(end) / Q(end - window)|
     <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times its window-start value at every record of
     the window, the end included (stricter than DESIGN's end-to-start ratio: a fall and
     recovery inside it, or a fall at its end); the critic loss not rising over the window
@@ -365,6 +365,21 @@ def critic_health(run: Run, seed: int, q_max: float | None,
         failing.append(f"Q {q_end:.3g} <= 0")
     elif q_max is not None and q_end > q_max:
         failing.append(f"Q {q_end:.3g} > {q_max:.3g}")
+    else:
+        # The bounds hold over the window, not at its end alone: a critic above the
+        # largest return the rewards allow for most of the window, back under it by the
+        # end, has overestimated all along.
+        span = steps > mid
+        low = np.flatnonzero(span & ~(q > 0))
+        high = (np.flatnonzero(span & (q > q_max)) if q_max is not None
+                else np.array([], int))
+        if low.size:
+            i = low[np.argmin(q[low])]
+            failing.append(f"Q {q[i]:.3g} <= 0 at {int(steps[i]) // 1000}k")
+        elif high.size:
+            i = high[np.argmax(q[high])]
+            failing.append(f"Q {q[i]:.3g} > {q_max:.3g} at {int(steps[i]) // 1000}k "
+                           f"({high.size} of {int(span.sum())} records)")
     if math.isfinite(q_mid) and q_mid != 0 and abs(q_end / q_mid) > 1.5:
         failing.append(f"Q x{q_end / q_mid:.2g} over the last {window // 1000}k")
     elif math.isfinite(q_mid) and q_mid > 0:

@@ -499,6 +499,12 @@ def test_critic_health_names_each_criterion_a_seed_fails(alpha_run) -> None:
     assert _health(run, flat) == []
     assert _health(run, flat[:-1] + [-3.0]) == ["Q -3 <= 0"]
     assert _health(run, flat, q_max=40.0) == ["Q 50 > 40"]
+    # the bounds hold at every record of the window, not at its end alone
+    over = flat[:13] + [58.0, 59.0] + flat[15:]
+    assert _health(run, over, q_max=55.0) == ["Q 59 > 55 at 70k (2 of 10 records)"]
+    assert _health(run, over[:10] + [70.0] + over[11:], q_max=55.0) == [
+        "Q 59 > 55 at 70k (2 of 10 records)"]  # before the window: not counted
+    assert _health(run, flat[:12] + [-1.0] + flat[13:])[0] == "Q -1 <= 0 at 60k"
     assert _health(run, flat[:-1] + [80.0]) == ["Q x1.6 over the last 50k"]
     # a fall to 30 at 75k and back: the end-to-start ratio alone would pass it
     assert _health(run, flat[:15] + [30.0] + flat[16:]) == ["Q x0.6 at 75k"]
