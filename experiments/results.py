@@ -346,8 +346,8 @@ def critic_health(run: Run, seed: int, q_max: float | None,
                   window: int = SCORE_WINDOW) -> list[str]:
     """The health criteria (DESIGN §6) one seed of ``run`` fails, from its training
     records, over ``health_window`` of its last record: ``0 < Q <= q_max`` at every record
-    of the window (``q_max`` = r_max / (1 - gamma), skipped when unknown); ``|Q(end) / Q(end - window)|
-    <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times its window-start value at every record of
+    of the window (``q_max`` = r_max / (1 - gamma), skipped when unknown);
+    ``|Q(end) / Q(end - window)| <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times its window-start value at every record of
     the window, the end included (stricter than DESIGN's end-to-start ratio: a fall and
     recovery inside it, or a fall at its end); the critic loss not rising over the window
     (its mean over the window's last tenth at most 1.5x its mean over the first tenth);
