@@ -586,12 +586,12 @@ def campaign_head_to_head(sets: OrderedDict[str, list[Run]]) -> str:
     others = sorted({r.row or "?" for name in cols for r in sets[name]} - {VERDICT_ROW})
     if not cols or not others:
         return ""
+    by_set = {name: {r.row: r for r in sets[name]} for name in cols}
     lines = ["| row | " + " | ".join(cols) + " |", "| --- |" + " ---: |" * len(cols)]
     for row in others:
         cells = []
         for name in cols:
-            by_row = {r.row: r for r in sets[name]}
-            mine, other = by_row[VERDICT_ROW], by_row.get(row)
+            mine, other = by_set[name][VERDICT_ROW], by_set[name].get(row)
             cells.append("" if other is None else head_to_head_cell(
                 window_scores(mine), window_scores(other),
                 _seeds_needed(VERDICT_ROW, name, mine), _seeds_needed(row, name, other)))
