@@ -347,18 +347,20 @@ def critic_health(run: Run, seed: int, q_max: float | None,
     """The health criteria (DESIGN §6) one seed of ``run`` fails, from its training
     records, over ``health_window`` of its last record: ``0 < Q <= q_max`` at every record
     of the window (``q_max`` = r_max / (1 - gamma), skipped when unknown);
-    ``|Q(end) / Q(end - window)| <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times its window-start value at every record of
-    the window, the end included (stricter than DESIGN's end-to-start ratio: a fall and
-    recovery inside it, or a fall at its end); the critic loss not rising over the window
-    (its mean over the window's last tenth at most 1.5x its mean over the first tenth);
-    ``|Δ ln α| < 1`` over the window (where the algorithm has an α). Empty: healthy;
-    ``["no records"]`` when the run has no training records for the seed."""
+    ``|Q(end) / Q(end - window)| <= 1.5``, and Q inside ``[1/1.5, 1.5]`` times its
+    window-start value at every record of the window, the end included (stricter than
+    DESIGN's end-to-start ratio: a fall and recovery inside it, or a fall at its end); the
+    critic loss not rising over the window (its mean over the window's last tenth at most
+    1.5x its mean over the first tenth); ``|Δ ln α| < 1`` over the window (where the
+    algorithm has an α). Empty: healthy; ``["no records"]`` when the run has no training
+    records for the seed."""
     steps, q = _series(run.train, seed, "train/q_mean")
     if not steps.size:
         return ["no records"]
     end = int(steps[-1])
     window = health_window(end, window)
     mid = end - window
+    in_window = steps > mid
     failing = []
     q_end, q_mid = float(q[-1]), _at(steps, q, mid)
     if not q_end > 0:
@@ -369,9 +371,8 @@ def critic_health(run: Run, seed: int, q_max: float | None,
         # The bounds hold over the window, not at its end alone: a critic above the
         # largest return the rewards allow for most of the window, back under it by the
         # end, has overestimated all along.
-        span = steps > mid
-        low = np.flatnonzero(span & ~(q > 0))
-        high = (np.flatnonzero(span & (q > q_max)) if q_max is not None
+        low = np.flatnonzero(in_window & ~(q > 0))
+        high = (np.flatnonzero(in_window & (q > q_max)) if q_max is not None
                 else np.array([], int))
         if low.size:
             i = low[np.argmin(q[low])]
@@ -379,14 +380,14 @@ def critic_health(run: Run, seed: int, q_max: float | None,
         elif high.size:
             i = high[np.argmax(q[high])]
             failing.append(f"Q {q[i]:.3g} > {q_max:.3g} at {int(steps[i]) // 1000}k "
-                           f"({high.size} of {int(span.sum())} records)")
+                           f"({high.size} of {int(in_window.sum())} records)")
     if math.isfinite(q_mid) and q_mid != 0 and abs(q_end / q_mid) > 1.5:
         failing.append(f"Q x{q_end / q_mid:.2g} over the last {window // 1000}k")
     elif math.isfinite(q_mid) and q_mid > 0:
         # A fall and a recovery inside the window leave the end-to-start ratio in bounds,
         # and that ratio has no lower bound, so the end record is tested here as well
         # (unless the sign test above has already named it).
-        inside = (steps > mid) & ((steps < end) | (q_end > 0))
+        inside = in_window & ((steps < end) | (q_end > 0))
         ratio = q[inside] / q_mid
         off = np.flatnonzero((ratio < 1 / 1.5) | (ratio > 1.5))
         if off.size:
